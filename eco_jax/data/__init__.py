@@ -1,0 +1,1 @@
+"""Real driving logs: windows and histories (``logs``), and the files they come from (``io``)."""

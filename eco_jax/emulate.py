@@ -1,0 +1,104 @@
+"""Plan emulator: a stand-in for a generative policy's sampling noise around a real future.
+
+This is an *emulation*, not a policy. No recorded policy outputs are available to eco_jax, so
+tests, demos and benchmarks perturb real recorded futures with noise shaped like the paper's
+observation about open-loop-trained planners: errors are temporally correlated, peak in the
+middle of the horizon and are small at the endpoint.
+
+Notation (one plan of N waypoints, recorded future f_i = (p_i, theta_i), i = 0 .. N-1)
+    tau_i = (i + 1) / N                                   normalised horizon time
+    env_i = sin(pi tau_i) + endpoint_fraction tau_i        envelope: 0 at now, peak mid-horizon
+    e^lon, e^lat ~ GP(0, k),  k(i, j) = exp(-(i - j)^2 / (2 l^2))   correlated (length l steps)
+    j^lon, j^lat ~ N(0, 1) i.i.d.                          jitter (the kinematically incoherent part)
+    d_i = env_i (sigma_lon e^lon_i + sigma_lat e^lat_i n_i)... along t_i and n_i = normal of theta_i
+    plan p'_i = p_i + env_i [ (s_lon e^lon_i + r_lon j^lon_i) t_i + (s_lat e^lat_i + r_lat j^lat_i) n_i ]
+    plan theta'_i = heading of the noisy segment p'_{i-1} -> p'_i + s_head eta_i,  eta ~ N(0, 1)
+The noise scales with the recorded speed (``speed_scale``), so a parked car gets little noise.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ._types import Array, Float
+from .trajectory import headings_from_positions
+
+
+class EmulatorProfile(NamedTuple):
+    """Noise magnitudes of an emulated policy (metres unless stated; a pytree)."""
+
+    lon_std: float = 0.6  # correlated along-track error at the envelope peak
+    lat_std: float = 0.4  # correlated cross-track error at the envelope peak
+    lon_jitter: float = 0.35  # uncorrelated along-track jitter at the peak
+    lat_jitter: float = 0.25  # uncorrelated cross-track jitter at the peak
+    heading_std: float = 0.05  # rad, heading noise on top of the noisy chord heading
+    length_scale: float = 1.5  # waypoints, GP correlation length
+    endpoint_fraction: float = 0.15  # envelope value at the endpoint (relative to the peak 1)
+    speed_scale: float = 5.0  # m/s; noise is multiplied by min(1, mean speed / speed_scale) + 0.2
+
+
+def _envelope(n: int, endpoint_fraction, dtype) -> Float[Array, "N"]:
+    tau = jnp.arange(1, n + 1, dtype=dtype) / n
+    return jnp.sin(jnp.pi * tau) + endpoint_fraction * tau
+
+
+def _gp_factor(n: int, length_scale, dtype) -> Float[Array, "N N"]:
+    i = jnp.arange(n, dtype=dtype)
+    k = jnp.exp(-((i[:, None] - i[None, :]) ** 2) / (2.0 * length_scale**2))
+    return jnp.linalg.cholesky(k + 1e-6 * jnp.eye(n, dtype=dtype))
+
+
+def emulate_plans(
+    key: Array,
+    future: Float[Array, "N 3"],
+    num_samples: int,
+    profile: EmulatorProfile = EmulatorProfile(),
+    *,
+    dt: float,
+) -> Float[Array, "S N 3"]:
+    """Draw `num_samples` emulated policy plans around one recorded future.
+
+    Args:
+        key: a ``jax.random.key``.
+        future: (N, 3) recorded future poses in the ego frame (the ground truth).
+        num_samples: S, samples per state.
+        profile: noise magnitudes.
+        dt: waypoint period, seconds (sets the speed used to scale the noise).
+
+    Returns:
+        (S, N, 3) plans (x, y, theta) in the ego frame.
+    """
+    future = jnp.asarray(future)
+    n, dtype = future.shape[0], future.dtype
+    env = _envelope(n, profile.endpoint_fraction, dtype)
+    chol = _gp_factor(n, profile.length_scale, dtype)
+    prev = jnp.concatenate([jnp.zeros((1, 2), dtype), future[:-1, :2]], axis=0)
+    speed = jnp.mean(jnp.linalg.norm(future[:, :2] - prev, axis=-1)) / dt
+    scale = jnp.minimum(1.0, speed / profile.speed_scale) + 0.2
+    k_corr, k_jit, k_head = jax.random.split(key, 3)
+    corr = jnp.einsum("ij,sjc->sic", chol, jax.random.normal(k_corr, (num_samples, n, 2), dtype))
+    jit = jax.random.normal(k_jit, (num_samples, n, 2), dtype)
+    lon = profile.lon_std * corr[..., 0] + profile.lon_jitter * jit[..., 0]
+    lat = profile.lat_std * corr[..., 1] + profile.lat_jitter * jit[..., 1]
+    theta = future[:, 2]
+    t_hat = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
+    n_hat = jnp.stack([-jnp.sin(theta), jnp.cos(theta)], axis=-1)
+    offset = scale * env[None, :, None] * (lon[..., None] * t_hat + lat[..., None] * n_hat)
+    pos = future[None, :, :2] + offset
+    head = headings_from_positions(pos)
+    head = head + scale * profile.heading_std * jax.random.normal(k_head, head.shape, dtype)
+    return jnp.concatenate([pos, head[..., None]], axis=-1)
+
+
+def emulate_batch(
+    key: Array,
+    futures: Float[Array, "W N 3"],
+    num_samples: int,
+    profile: EmulatorProfile = EmulatorProfile(),
+    *,
+    dt: float,
+) -> Float[Array, "W S N 3"]:
+    """``emulate_plans`` for each of W futures, with independent keys (W, S, N, 3)."""
+    keys = jax.random.split(key, futures.shape[0])
+    return jax.vmap(lambda k, f: emulate_plans(k, f, num_samples, profile, dt=dt))(keys, futures)

@@ -1,0 +1,244 @@
+"""The one batched entry point: validate, flatten batch dims, pick dtype and solver, fall back.
+
+``refine(plans, history, history_mask, weights=..., boundary=..., dt=...)`` solves, for every plan
+in the batch,
+
+    x* = argmin_x  w_s S(z) + w_c C(z) + w_d D(x, x0)   s.t. pinned rows of x equal x0
+
+(see ``cost``), started at the policy's plan x0. A solve that ends non-finite or above its starting
+objective is reverted: the plan comes back unmodified, ``converged`` False, ``status`` says why.
+"""
+
+import contextlib
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import cost
+from ._types import ArrayLike
+from .boundary import Boundary, check_boundary, make_problem
+from .solvers import lbfgs
+from .solvers._result import SolverResult
+from .trajectory import as_poses
+
+DEFAULT_DT = 0.5  # s: waypoint period of the policies ECO was published with
+
+# status codes (res.status)
+CONVERGED = 0  # the solver's stopping test was met
+MAX_STEPS = 1  # iteration cap reached; the (improved) plan is kept
+NONFINITE = 2  # the solve produced a non-finite value: plan reverted to the input
+WORSE = 3  # the solve ended above the starting objective: plan reverted to the input
+STATUS_NAMES = ("converged", "max_steps", "nonfinite", "worse")
+
+
+class RefineResult(NamedTuple):
+    """Batched result of ``refine``; leading dims are those of the input plans.
+
+    Attributes:
+        plan: refined plan, same shape as the input (..., N, 2) or (..., N, 3).
+        poses: (..., N, 3) refined (x, y, theta).
+        objective: (...,) final objective J (the paper's, without the pin penalty).
+        initial_objective: (...,) J of the input plan.
+        iterations: (...,) int solver iterations.
+        converged: (...,) bool, True when the solver converged and the result was kept.
+        status: (...,) int, one of CONVERGED, MAX_STEPS, NONFINITE, WORSE.
+    """
+
+    plan: ArrayLike
+    poses: ArrayLike
+    objective: ArrayLike
+    initial_objective: ArrayLike
+    iterations: ArrayLike
+    converged: ArrayLike
+    status: ArrayLike
+
+
+def _solve_one(ref, history, history_mask, weights, *, boundary, config):
+    problem = make_problem(ref, history, history_mask, boundary)
+    j0 = cost.eco_objective(ref, problem, weights)
+    res: SolverResult = lbfgs.solve(ref, problem, weights, config)
+    j1 = cost.eco_objective(res.x, problem, weights)
+    finite = jnp.isfinite(j1) & jnp.all(jnp.isfinite(res.x))
+    better = j1 <= j0
+    keep = finite & better
+    x = jnp.where(keep, res.x, ref)
+    status = jnp.where(
+        ~finite,
+        NONFINITE,
+        jnp.where(~better, WORSE, jnp.where(res.converged, CONVERGED, MAX_STEPS)),
+    )
+    return x, jnp.where(keep, j1, j0), j0, res.num_steps, keep & res.converged, status
+
+
+@jax.jit(static_argnames=("boundary", "config"))
+def _solve_batch(ref, history, history_mask, weights, boundary, config):
+    fn = jax.vmap(lambda r, h, m, w: _solve_one(r, h, m, w, boundary=boundary, config=config))
+    return fn(ref, history, history_mask, weights)
+
+
+def _is_traced(*xs) -> bool:
+    return any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def _first_bad(values: np.ndarray, batch_shape: tuple, valid: np.ndarray | None = None):
+    """Batch index of the first plan with a non-finite entry, or None."""
+    bad = ~np.isfinite(values)
+    if valid is not None:
+        bad &= valid[..., None]
+    bad = bad.reshape(batch_shape + (-1,)).any(axis=-1)
+    if not bad.any():
+        return None
+    return tuple(int(i) for i in np.argwhere(bad)[0])
+
+
+def _validate(plans, history, history_mask, weights, dt):
+    if plans.ndim < 2 or plans.shape[-1] not in (2, 3):
+        raise ValueError(f"plans must have shape (..., N, 2) or (..., N, 3), got {plans.shape}")
+    if plans.shape[-2] < 3:
+        raise ValueError(f"plans must have N >= 3 waypoints, got shape {plans.shape}")
+    batch = plans.shape[:-2]
+    if history is not None:
+        if history.ndim < 2 or history.shape[-1] != 3:
+            raise ValueError(f"history must have shape (..., K, 3), got {history.shape}")
+        if history.shape[:-2] not in ((), batch):
+            raise ValueError(
+                f"history batch shape {history.shape[:-2]} (history shape {history.shape}) does "
+                f"not match plans batch shape {batch} (plans shape {plans.shape})"
+            )
+        if history_mask is not None and history_mask.shape not in (
+            history.shape[:-1],
+            history.shape[-2:-1],
+            batch + history.shape[-2:-1],
+        ):
+            raise ValueError(
+                f"history_mask must have shape {history.shape[:-1]} to match history "
+                f"{history.shape}, got {history_mask.shape}"
+            )
+    elif history_mask is not None:
+        raise ValueError(f"history_mask given (shape {history_mask.shape}) without history")
+    if not np.isscalar(dt) and np.ndim(dt) != 0 or not np.isfinite(dt) or float(dt) <= 0:
+        raise ValueError(f"dt must be a positive finite scalar in seconds, got {dt!r}")
+    for name, w in zip(cost.Weights._fields, weights, strict=True):
+        if _is_traced(w):
+            continue
+        w = np.asarray(w)
+        if w.shape not in ((), batch):
+            raise ValueError(f"weights.{name} must be a scalar or of shape {batch}, got {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(f"weights.{name} must be finite and >= 0, got {w}")
+    if not _is_traced(plans):
+        idx = _first_bad(np.asarray(plans), batch)
+        if idx is not None:
+            raise ValueError(
+                f"plans has non-finite values at batch index {idx} (shape {plans.shape})"
+            )
+    if history is not None and not _is_traced(history, history_mask):
+        h = np.broadcast_to(np.asarray(history), batch + history.shape[-2:])
+        m = None
+        if history_mask is not None:
+            m = np.broadcast_to(np.asarray(history_mask, bool), batch + history.shape[-2:-1])
+        idx = _first_bad(h, batch, m)
+        if idx is not None:
+            raise ValueError(
+                f"history has non-finite values at batch index {idx} where history_mask is True "
+                f"(shape {history.shape})"
+            )
+
+
+def refine(
+    plans: ArrayLike,
+    history: ArrayLike | None = None,
+    history_mask: ArrayLike | None = None,
+    *,
+    weights: cost.Weights = cost.Weights(),
+    boundary: Boundary = Boundary(),
+    dt: float = DEFAULT_DT,
+    solver: lbfgs.LbfgsConfig | str = "lbfgs",
+    dtype: str | None = "float64",
+) -> RefineResult:
+    """Refine a batch of plans with ECO.
+
+    Args:
+        plans: (..., N, 2) positions or (..., N, 3) poses (x, y, theta) in the ego frame (x
+            forward, y left, current pose at the origin), metres / radians, N >= 3.
+        history: (..., K, 3) executed poses h_-K..h_-1 (oldest first, ego frame), or (K, 3) shared
+            by the whole batch, or None (only h_0 is anchored).
+        history_mask: (..., K) bool, True where a history pose exists (episode start); None = all.
+        weights: ECO weights; each leaf a scalar or of the plans' batch shape.
+        boundary: start ("history" | "first_waypoint") and end ("pinned" | "free").
+        dt: waypoint period in seconds (validated and kept for the metrics; the objective itself
+            is geometric).
+        solver: "lbfgs" or an ``LbfgsConfig``.
+        dtype: "float64" (default; enables x64 for this call if the caller has not) or "float32",
+            or None to keep the input's floating dtype.
+
+    Returns:
+        RefineResult with arrays of the input's kind (numpy in, numpy out; JAX in, JAX out).
+
+    Raises:
+        ValueError: bad shapes, N < 3, mismatched batch shapes, non-finite values (naming the
+            argument, its shape and the first offending batch index), bad weights or dt.
+    """
+    boundary = check_boundary(Boundary(*boundary))
+    config = _solver_config(solver)
+    as_numpy = not isinstance(plans, jax.Array)
+    traced = _is_traced(plans, history, history_mask, *weights)
+    if not traced:
+        plans = np.asarray(plans) if as_numpy else plans
+        history = None if history is None else (np.asarray(history) if as_numpy else history)
+        history_mask = None if history_mask is None else np.asarray(history_mask, bool)
+    _validate(plans, history, history_mask, weights, dt)
+    if dtype not in (None, "float32", "float64"):
+        raise ValueError(f"dtype must be 'float32', 'float64' or None, got {dtype!r}")
+    if dtype is None or traced:
+        dtype = (
+            jnp.asarray(plans).dtype
+            if jnp.issubdtype(jnp.asarray(plans).dtype, jnp.floating)
+            else "float32"
+        )
+    x64 = np.dtype(dtype) == np.float64 and not jax.config.jax_enable_x64
+    ctx = jax.enable_x64(True) if x64 else contextlib.nullcontext()
+    with ctx:
+        out = _refine(plans, history, history_mask, weights, boundary, config, dtype)
+    if as_numpy:
+        out = RefineResult(*(np.asarray(a) for a in out))
+    return out
+
+
+def _solver_config(solver) -> lbfgs.LbfgsConfig:
+    if isinstance(solver, lbfgs.LbfgsConfig):
+        return solver
+    if solver == "lbfgs":
+        return lbfgs.LbfgsConfig()
+    raise ValueError(f"solver must be 'lbfgs' or an LbfgsConfig, got {solver!r}")
+
+
+def _refine(plans, history, history_mask, weights, boundary, config, dtype) -> RefineResult:
+    plans = jnp.asarray(plans, dtype)
+    batch, n, d = plans.shape[:-2], plans.shape[-2], plans.shape[-1]
+    b = int(np.prod(batch, dtype=int))
+    ref = as_poses(plans).reshape(b, n, 3)
+    if history is None:
+        history = jnp.zeros((b, 0, 3), dtype)
+    history = jnp.asarray(history, dtype)
+    k = history.shape[-2]
+    history = jnp.broadcast_to(history, batch + (k, 3)).reshape(b, k, 3)
+    if history_mask is None:
+        history_mask = jnp.ones((b, k), bool)
+    history_mask = jnp.broadcast_to(jnp.asarray(history_mask, bool), batch + (k,)).reshape(b, k)
+    w = cost.Weights(*(jnp.broadcast_to(jnp.asarray(v, dtype), batch).reshape(b) for v in weights))
+    x, j1, j0, steps, conv, status = _solve_batch(ref, history, history_mask, w, boundary, config)
+    poses = x.reshape(batch + (n, 3))
+    # pinned rows are the input's rows bit for bit (apply_pins selects them)
+    plan = poses if d == 3 else poses[..., :2]
+    return RefineResult(
+        plan=plan,
+        poses=poses,
+        objective=j1.reshape(batch),
+        initial_objective=j0.reshape(batch),
+        iterations=steps.reshape(batch),
+        converged=conv.reshape(batch),
+        status=status.reshape(batch),
+    )
