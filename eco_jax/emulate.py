@@ -16,6 +16,7 @@ Notation (one plan of N waypoints, recorded future f_i = (p_i, theta_i), i = 0 .
 The noise scales with the recorded speed (``speed_scale``), so a parked car gets little noise.
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -84,13 +85,16 @@ def emulate_plans(
     theta = future[:, 2]
     t_hat = jnp.stack([jnp.cos(theta), jnp.sin(theta)], axis=-1)
     n_hat = jnp.stack([-jnp.sin(theta), jnp.cos(theta)], axis=-1)
-    offset = scale * env[None, :, None] * (lon[..., None] * t_hat + lat[..., None] * n_hat)
+    offset = (
+        scale * env[None, :, None] * (lon[..., None] * t_hat[None] + lat[..., None] * n_hat[None])
+    )
     pos = future[None, :, :2] + offset
     head = headings_from_positions(pos)
     head = head + scale * profile.heading_std * jax.random.normal(k_head, head.shape, dtype)
     return jnp.concatenate([pos, head[..., None]], axis=-1)
 
 
+@functools.partial(jax.jit, static_argnames=("num_samples", "dt"))
 def emulate_batch(
     key: Array,
     futures: Float[Array, "W N 3"],

@@ -20,6 +20,11 @@ def _rotate(p: Float[Array, "*b 2"], angle: Float[Array, "*a"]) -> Float[Array, 
     return jnp.concatenate([c * x - s * y, s * x + c * y], axis=-1)
 
 
+def _lift(origin: Array, ndim: int) -> Array:
+    """Give `origin` (3,) as many axes as the poses (explicit rank, no implicit promotion)."""
+    return jnp.reshape(origin, (1,) * (ndim - 1) + (3,))
+
+
 def to_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Array, "*b 3"]:
     """Express world poses in the ego frame of `origin` (heading wrapped to [-pi, pi)).
 
@@ -30,16 +35,18 @@ def to_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Arra
     Returns:
         (..., 3) poses in the ego frame.
     """
-    poses, origin = jnp.asarray(poses), jnp.asarray(origin)
-    p = _rotate(poses[..., :2] - origin[:2], -origin[2])
-    return jnp.concatenate([p, wrap(poses[..., 2:] - origin[2])], axis=-1)
+    poses = jnp.asarray(poses)
+    o = _lift(jnp.asarray(origin), poses.ndim)
+    p = _rotate(poses[..., :2] - o[..., :2], -o[..., 2])
+    return jnp.concatenate([p, wrap(poses[..., 2:] - o[..., 2:])], axis=-1)
 
 
 def from_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Array, "*b 3"]:
     """Inverse of ``to_ego``: ego-frame poses of `origin` back to the world frame."""
-    poses, origin = jnp.asarray(poses), jnp.asarray(origin)
-    p = _rotate(poses[..., :2], origin[2]) + origin[:2]
-    return jnp.concatenate([p, wrap(poses[..., 2:] + origin[2])], axis=-1)
+    poses = jnp.asarray(poses)
+    o = _lift(jnp.asarray(origin), poses.ndim)
+    p = _rotate(poses[..., :2], o[..., 2]) + o[..., :2]
+    return jnp.concatenate([p, wrap(poses[..., 2:] + o[..., 2:])], axis=-1)
 
 
 def from_hugsim(plan: Float[Array, "*b n 2"]) -> Float[Array, "*b n 2"]:

@@ -221,12 +221,12 @@ def _refine(plans, history, history_mask, weights, boundary, config, dtype) -> R
     b = int(np.prod(batch, dtype=int))
     ref = as_poses(plans).reshape(b, n, 3)
     if history is None:
-        history = jnp.zeros((b, 0, 3), dtype)
+        history = jnp.zeros((0, 3), dtype)
     history = jnp.asarray(history, dtype)
     k = history.shape[-2]
     history = jnp.broadcast_to(history, batch + (k, 3)).reshape(b, k, 3)
     if history_mask is None:
-        history_mask = jnp.ones((b, k), bool)
+        history_mask = jnp.ones((k,), bool)
     history_mask = jnp.broadcast_to(jnp.asarray(history_mask, bool), batch + (k,)).reshape(b, k)
     w = cost.Weights(*(jnp.broadcast_to(jnp.asarray(v, dtype), batch).reshape(b) for v in weights))
     x, j1, j0, steps, conv, status = _solve_batch(ref, history, history_mask, w, boundary, config)

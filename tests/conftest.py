@@ -4,8 +4,14 @@
 precision (tests that need float64 skip themselves through the ``x64`` fixture).
 """
 
-import jax
-import pytest
+import os
+
+# scipy's L-BFGS-B calls BLAS on tiny vectors; a multi-threaded OpenBLAS spinning on a loaded
+# 2-core machine made each solve 15x slower. The reference is single-core, as in the paper.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 
 def pytest_addoption(parser):

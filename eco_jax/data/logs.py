@@ -144,14 +144,19 @@ def windows_from_log(
     count = int(np.floor((t_last - t0) / stride + 1e-9)) + 1 if t_last >= t0 else 0
     t_now = jnp.asarray(t0 + stride * np.arange(count), jnp.asarray(poses).dtype)
 
+    if count == 0:
+        z = jnp.zeros
+        return Windows(z((0, K, 3)), z((0, K), bool), z((0, N, 3)), z((0,)), z((0, 3)))
+    hist, mask, fut, origin = _windows(jnp.asarray(times), jnp.asarray(poses), t_now, K, N, dt)
+    return Windows(hist, mask, fut, t_now, origin)
+
+
+@jax.jit(static_argnames=("K", "N", "dt"))
+def _windows(times, poses, t_now, K, N, dt):
     def one(t):
         hist, mask = history_from_log(times, poses, t, K=K, dt=dt)
         now, _ = interpolate_poses(times, poses, jnp.reshape(t, (1,)))
         fut, _ = interpolate_poses(times, poses, t + dt * jnp.arange(1, N + 1))
         return hist, mask, to_ego(fut, now[0]), now[0]
 
-    if count == 0:
-        z = jnp.zeros
-        return Windows(z((0, K, 3)), z((0, K), bool), z((0, N, 3)), z((0,)), z((0, 3)))
-    hist, mask, fut, origin = jax.vmap(one)(t_now)
-    return Windows(hist, mask, fut, t_now, origin)
+    return jax.vmap(one)(t_now)

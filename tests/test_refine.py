@@ -1,0 +1,205 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import eco_jax as eco
+from eco_jax import boundary, cost
+from eco_jax.solvers import lbfgs
+
+from . import helpers, reference
+
+
+@pytest.fixture(scope="module")
+def real():
+    return helpers.real_plans(limit=40, seed=1)
+
+
+def test_endpoint_bit_exact_and_shapes(real):
+    plans, h, m, _ = real
+    res = eco.refine(plans, h, m)
+    assert isinstance(res.plan, np.ndarray) and res.plan.shape == plans.shape
+    assert res.poses.shape == plans.shape and res.objective.shape == plans.shape[:1]
+    np.testing.assert_array_equal(res.plan[:, -1], plans[:, -1])
+    assert res.converged.dtype == bool and res.iterations.dtype.kind == "i"
+    assert np.all(res.objective <= res.initial_objective)
+    assert np.all(np.isfinite(res.plan))
+    # refinement changed the intermediate waypoints of noisy plans
+    assert np.abs(res.plan[:, :-1] - plans[:, :-1]).max() > 0.01
+
+
+def test_position_only_plans(real):
+    plans, h, m, _ = real
+    res = eco.refine(plans[:8, :, :2], h[:8], m[:8])
+    assert res.plan.shape == (8, 6, 2) and res.poses.shape == (8, 6, 3)
+    np.testing.assert_array_equal(res.plan[:, -1], plans[:8, -1, :2])
+    heads = np.asarray(eco.headings_from_positions(plans[:8, :, :2]))
+    np.testing.assert_array_equal(res.poses[:, -1, 2], heads[:, -1])
+
+
+def test_first_waypoint_variant_pins_both_ends(real):
+    plans, h, m, _ = real
+    res = eco.refine(plans[:8], h[:8], m[:8], boundary=eco.Boundary("first_waypoint", "pinned"))
+    np.testing.assert_array_equal(res.plan[:, [0, -1]], plans[:8, [0, -1]])
+    free = eco.refine(plans[:8], h[:8], m[:8], boundary=eco.Boundary("history", "free"))
+    assert np.abs(free.plan[:, -1] - plans[:8, -1]).max() > 1e-4
+
+
+def test_straight_line_is_a_fixed_point():
+    x0 = np.stack([4.0 * np.arange(1, 7), np.zeros(6), np.zeros(6)], -1)
+    h = np.array([[-8.0, 0.0, 0.0], [-4.0, 0.0, 0.0]])
+    res = eco.refine(x0, h)
+    np.testing.assert_allclose(res.plan, x0, atol=1e-9)
+    assert res.objective == pytest.approx(0.0, abs=1e-12)
+
+
+def test_batch_shape_equals_one_by_one(real):
+    plans, h, m, _ = real
+    p = plans[:6].reshape(2, 3, 6, 3)
+    res = eco.refine(p, h[:6].reshape(2, 3, 2, 3), m[:6].reshape(2, 3, 2))
+    assert res.plan.shape == (2, 3, 6, 3) and res.objective.shape == (2, 3)
+    for i in range(6):
+        one = eco.refine(plans[i], h[i], m[i])
+        np.testing.assert_allclose(res.plan.reshape(6, 6, 3)[i], one.plan, atol=1e-9)
+        assert res.objective.reshape(6)[i] == pytest.approx(float(one.objective), rel=1e-9)
+
+
+def test_two_pi_heading_invariance(real):
+    plans, h, m, _ = real
+    p2 = plans[:8].copy()
+    p2[:, 2, 2] += 2 * np.pi
+    h2 = h[:8].copy()
+    h2[:, 1, 2] -= 2 * np.pi
+    a = eco.refine(plans[:8], h[:8], m[:8])
+    b = eco.refine(p2, h2, m[:8])
+    np.testing.assert_allclose(b.plan[..., :2], a.plan[..., :2], atol=1e-6)
+    np.testing.assert_allclose(np.cos(b.plan[..., 2] - a.plan[..., 2]), 1.0, atol=1e-9)
+    np.testing.assert_allclose(b.objective, a.objective, rtol=1e-6, atol=1e-9)
+
+
+_solve = jax.jit(lbfgs.solve, static_argnames="config")
+
+
+def test_rigid_motion_invariance_of_the_solution(x64, real):
+    plans, h, m, _ = real
+    rng = np.random.default_rng(0)
+    for i in range(4):
+        problem = boundary.make_problem(jnp.asarray(plans[i]), h[i], m[i], eco.Boundary())
+        base = _solve(problem.ref, problem, cost.Weights(), lbfgs.LbfgsConfig())
+        phi, t = rng.uniform(-np.pi, np.pi), rng.uniform(-30, 30, 2)
+        rot = jnp.array([[np.cos(phi), np.sin(phi)], [-np.sin(phi), np.cos(phi)]])
+
+        def move(q, rot=rot, phi=phi, t=t):
+            return jnp.concatenate([q[:, :2] @ rot + jnp.asarray(t)[None], q[:, 2:] + phi], axis=1)
+
+        moved = problem._replace(ref=move(problem.ref), anchor=move(problem.anchor))
+        out = _solve(moved.ref, moved, cost.Weights(), lbfgs.LbfgsConfig())
+        np.testing.assert_allclose(np.asarray(out.x), np.asarray(move(base.x)), atol=1e-5)
+        assert float(out.value) == pytest.approx(float(base.value), rel=1e-6, abs=1e-9)
+
+
+def test_float32_works(real):
+    plans, h, m, _ = real
+    res = eco.refine(plans[:16], h[:16], m[:16], dtype="float32")
+    assert res.plan.dtype == np.float32
+    np.testing.assert_array_equal(res.plan[:, -1], plans[:16, -1].astype(np.float32))
+    assert np.all(res.objective <= res.initial_objective)
+    ref = eco.refine(plans[:16], h[:16], m[:16])
+    # float32 reaches the float64 optimum to its documented tolerance
+    np.testing.assert_allclose(res.objective, ref.objective, rtol=1e-3, atol=1e-3)
+
+
+def test_jax_arrays_in_jax_arrays_out(real):
+    plans, h, m, _ = real
+    res = eco.refine(jnp.asarray(plans[:2]), jnp.asarray(h[:2]), jnp.asarray(m[:2]))
+    assert isinstance(res.plan, jax.Array) and isinstance(res.objective, jax.Array)
+
+
+def test_failed_solve_returns_unmodified_plan(real, monkeypatch):
+    plans, h, m, _ = real
+    from eco_jax.solvers._result import SolverResult
+
+    def broken(x0, problem, weights, config):
+        bad = x0.at[1, 0].set(jnp.nan)
+        return SolverResult(bad, jnp.nan, jnp.nan, jnp.asarray(3), jnp.asarray(True))
+
+    monkeypatch.setattr(lbfgs, "solve", broken)
+    eco.refine.__globals__["_solve_batch"].clear_cache()
+    try:
+        res = eco.refine(plans[:3], h[:3], m[:3], solver="lbfgs")
+    finally:
+        eco.refine.__globals__["_solve_batch"].clear_cache()
+    np.testing.assert_array_equal(res.plan, plans[:3])
+    assert not res.converged.any() and np.all(res.status == 2)
+    np.testing.assert_allclose(res.objective, res.initial_objective)
+
+
+@pytest.mark.slow
+def test_objective_matches_or_beats_scipy_on_real_logs(x64):
+    plans, h, m, _ = helpers.real_plans(stride=0.5, seed=7)
+    assert len(plans) >= 200
+    res = eco.refine(plans, h, m)
+    ours, theirs = [], []
+    for i in range(len(plans)):
+        _, j, _ = reference.scipy_refine_fast(plans[i], h[i], m[i])
+        theirs.append(j)
+        # our reported objective is the paper's J of our plan
+        ours.append(reference.objective(res.plan[i], plans[i], h[i], m[i]))
+    ours, theirs = np.array(ours), np.array(theirs)
+    np.testing.assert_allclose(res.objective, ours, rtol=1e-9, atol=1e-12)
+    ok = ours <= theirs * (1 + 1e-6) + 1e-12
+    assert ok.mean() >= 0.99, (ok.mean(), np.sort(ours / theirs)[-5:])
+
+
+BAD = [
+    (dict(plans=np.zeros(6)), "plans"),
+    (dict(plans=np.zeros((4, 6, 4))), "plans"),
+    (dict(plans=np.zeros((4, 2, 3))), "N >= 3"),
+    (dict(plans=np.zeros((4, 6, 3)), history=np.zeros((3, 2, 3))), "history batch shape"),
+    (dict(plans=np.zeros((4, 6, 3)), history=np.zeros((4, 2, 2))), "history must"),
+    (
+        dict(
+            plans=np.zeros((4, 6, 3)),
+            history=np.zeros((4, 2, 3)),
+            history_mask=np.ones((4, 3), bool),
+        ),
+        "history_mask",
+    ),
+    (dict(plans=np.zeros((6, 3)), history_mask=np.ones(2, bool)), "history_mask"),
+]
+
+
+@pytest.mark.parametrize("kwargs,match", BAD)
+def test_bad_shapes_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match) as e:
+        eco.refine(**kwargs)
+    assert "shape" in str(e.value) or "N >= 3" in str(e.value)
+
+
+def test_nonfinite_values_name_first_batch_index():
+    p = np.ones((2, 3, 6, 3))
+    p[1, 2, 4, 0] = np.nan
+    with pytest.raises(ValueError, match=r"plans has non-finite values at batch index \(1, 2\)"):
+        eco.refine(p)
+    h = np.zeros((2, 3, 2, 3))
+    h[0, 1, 0, 2] = np.inf
+    with pytest.raises(ValueError, match=r"history has non-finite values at batch index \(0, 1\)"):
+        eco.refine(np.ones((2, 3, 6, 3)), h)
+    mask = np.ones((2, 3, 2), bool)
+    mask[0, 1, 0] = False  # a missing pose may be NaN
+    h[0, 1, 0, 2] = np.nan
+    eco.refine(np.ones((2, 3, 6, 3)) * np.arange(1, 7)[:, None], h, mask)
+
+
+def test_bad_options_raise():
+    p = np.ones((6, 3))
+    with pytest.raises(ValueError, match="dt"):
+        eco.refine(p, dt=-0.5)
+    with pytest.raises(ValueError, match="weights.w_c"):
+        eco.refine(p, weights=eco.Weights(3.0, -1.0, 0.05))
+    with pytest.raises(ValueError, match="boundary.end"):
+        eco.refine(p, boundary=eco.Boundary("history", "floating"))
+    with pytest.raises(ValueError, match="solver"):
+        eco.refine(p, solver="newton")
+    with pytest.raises(ValueError, match="dtype"):
+        eco.refine(p, dtype="float16")
