@@ -9,11 +9,11 @@ Notation (one plan of N waypoints, recorded future f_i = (p_i, theta_i), i = 0 .
     tau_i = (i + 1) / N                                   normalised horizon time
     env_i = sin(pi tau_i) + endpoint_fraction tau_i        envelope: 0 at now, peak mid-horizon
     e^lon, e^lat ~ GP(0, k),  k(i, j) = exp(-(i - j)^2 / (2 l^2))   correlated (length l steps)
-    j^lon, j^lat ~ N(0, 1) i.i.d.                          jitter (the kinematically incoherent part)
-    d_i = env_i (sigma_lon e^lon_i + sigma_lat e^lat_i n_i)... along t_i and n_i = normal of theta_i
-    plan p'_i = p_i + env_i [ (s_lon e^lon_i + r_lon j^lon_i) t_i + (s_lat e^lat_i + r_lat j^lat_i) n_i ]
+    j^lon, j^lat ~ N(0, 1) i.i.d.                jitter (the kinematically incoherent part)
+    t_i, n_i = unit tangent and left normal of the recorded heading theta_i
+    p'_i = p_i + g env_i [(s_lon e^lon_i + r_lon j^lon_i) t_i + (s_lat e^lat_i + r_lat j^lat_i) n_i]
     plan theta'_i = heading of the noisy segment p'_{i-1} -> p'_i + s_head eta_i,  eta ~ N(0, 1)
-The noise scales with the recorded speed (``speed_scale``), so a parked car gets little noise.
+g = min(1, mean recorded speed / speed_scale) + 0.2, so a parked car gets little noise.
 """
 
 import functools

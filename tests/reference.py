@@ -16,7 +16,7 @@ def wrap(a):
 
 
 def rows(x, x0, history, history_mask, start, end):
-    """The rows of z that exist, as a list of (pose, kind) with kind 'anchor', 'free' or 'pinned'."""
+    """Rows of z as (pose, kind, exists); kind is 'anchor', 'pinned' or ('free', i)."""
     n = len(x0)
     out = []
     if start == "history":
@@ -101,7 +101,7 @@ def scipy_refine(
     end="pinned",
     **options,
 ):
-    """The paper's method: scipy L-BFGS-B from x0 with the analytic gradient. Returns (x, J, nit)."""
+    """The paper's method: scipy L-BFGS-B from x0, analytic gradient. Returns (x, J, nit)."""
     x0 = np.asarray(x0, float)
 
     def f(v):

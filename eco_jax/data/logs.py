@@ -3,7 +3,8 @@
 Notation
     a log: times t_j (T,), world poses q_j = (x, y, theta) (T, 3), heading unwrapped before
     interpolating; a pose at time t is the linear interpolation of x, y and unwrapped theta.
-    history at t_now: h_-k = q(t_now - k dt), k = K .. 1 (oldest first), in the ego frame of q(t_now)
+    history at t_now: h_-k = q(t_now - k dt), k = K .. 1 (oldest first),
+                      in the ego frame of q(t_now)
     future at t_now:  x_i = q(t_now + (i + 1) dt), i = 0 .. N-1, same frame
 A history pose before the log's first sample does not exist (mask False); its row is zero.
 """
@@ -102,7 +103,8 @@ def history_from_log(
 def _check_log(times, poses, dt) -> None:
     if np.ndim(times) != 1 or np.ndim(poses) != 2 or np.shape(poses) != (np.shape(times)[0], 3):
         raise ValueError(
-            f"times must be (T,) and poses (T, 3), got times {np.shape(times)}, poses {np.shape(poses)}"
+            f"times must be (T,) and poses (T, 3), got times {np.shape(times)}, "
+            f"poses {np.shape(poses)}"
         )
     if not np.isscalar(dt) and np.ndim(dt) != 0 or float(dt) <= 0:
         raise ValueError(f"dt must be a positive scalar in seconds, got {dt!r}")
