@@ -3,6 +3,7 @@
 from . import boundary as boundary
 from . import cost as cost
 from . import frames as frames
+from . import metrics as metrics
 from . import trajectory as trajectory
 from .boundary import Boundary as Boundary
 from .boundary import Problem as Problem
@@ -13,14 +14,37 @@ from .cost import smoothness as smoothness
 from .cost import turn_penalty as turn_penalty
 from .data.logs import history_from_log as history_from_log
 from .data.logs import windows_from_log as windows_from_log
-from .refine import DEFAULT_DT as DEFAULT_DT
+from .metrics import LIMITS as LIMITS
+from .metrics import Limits as Limits
+from .metrics import ade as ade
+from .metrics import deficit as deficit
+from .metrics import delta_ade as delta_ade
+from .metrics import delta_fde as delta_fde
+from .metrics import fde as fde
+from .metrics import hugsim_comfort as hugsim_comfort
+from .metrics import kinematics as kinematics
+from .metrics import violations as violations
+from .metrics import waypoint_collisions as waypoint_collisions
 from .refine import RefineResult as RefineResult
 from .refine import refine as refine
 from .solvers import LbfgsConfig as LbfgsConfig
+from .trajectory import DEFAULT_DT as DEFAULT_DT
 from .trajectory import headings_from_positions as headings_from_positions
 from .trajectory import wrap as wrap
 
 __all__ = [
+    "LIMITS",
+    "Limits",
+    "ade",
+    "deficit",
+    "delta_ade",
+    "delta_fde",
+    "fde",
+    "hugsim_comfort",
+    "kinematics",
+    "violations",
+    "waypoint_collisions",
+    "metrics",
     "DEFAULT_DT",
     "Boundary",
     "LbfgsConfig",

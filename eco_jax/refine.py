@@ -21,9 +21,8 @@ from ._types import ArrayLike
 from .boundary import Boundary, check_boundary, make_problem
 from .solvers import lbfgs
 from .solvers._result import SolverResult
-from .trajectory import as_poses
+from .trajectory import DEFAULT_DT, as_poses
 
-DEFAULT_DT = 0.5  # s: waypoint period of the policies ECO was published with
 
 # status codes (res.status)
 CONVERGED = 0  # the solver's stopping test was met

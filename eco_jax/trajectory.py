@@ -17,6 +17,7 @@ from jax import lax
 from ._types import Array, ArrayLike, Bool, Float
 
 MIN_SEGMENT = 1e-3  # m: shorter segments inherit the previous heading
+DEFAULT_DT = 0.5  # s: waypoint period of the policies ECO was published with (the one default)
 
 
 def wrap(angle: ArrayLike) -> Array:
