@@ -1,0 +1,486 @@
+"""Log-replay closed loop on real scenes, HUGSIM-style scoring, and the controller-burden replay.
+
+Notation (one episode; world frame; control period h = 0.25 s, plan period dt = 0.5 s, N waypoints)
+    s_j = (x, y, theta, v, delta)      simulated ego state at t_j = t_0 + j h (the bicycle)
+    route                              the logged ego path from t_0 to the log's end
+    tau_j                              route time of the point of the route nearest to s_j
+                                       (searched within ``SEARCH_WINDOW`` of tau_{j-1} + h)
+    route future  r_i = q_log(tau_j + (i + 1) dt) in the ego frame of s_j, i = 0 .. N-1
+    plan          x = emulate(r) (noise of a generative policy) or r itself (perfect policy)
+                  optionally x <- ECO(x, history of the *executed* poses via history_from_log)
+    control       u = iLQR(x, v_j, delta_j).inputs[0];  s_{j+1} = bicycle(s_j, u, h), delta clipped
+    agents        replay their logged tracks (nearest 10 Hz frame)
+
+Per-step plan score, as HUGSIM scores each step's plan
+    NC   = 0 if the ego box at any waypoint overlaps an agent box of that waypoint's frame, else 1
+    TTC  = 0 if, for tau in {0.5, 1.0} s, any waypoint's ego box moved by its velocity * tau
+           overlaps an agent box moved by the agent's logged velocity * tau, else 1
+    COM  = ``metrics.hugsim_comfort`` of the plan (HUGSIM's limits)
+    score_j = NC (5 TTC + 2 COM) / 7
+HUGSIM also multiplies by DAC (drivable-area compliance); no map is available in these logs, so
+DAC is taken as 1 and the score is an upper bound of HUGSIM's on the same plans.
+Episode: RC = route completion (arc length reached / route length, 1 once >= 90%);
+HD-score = RC * mean_j score_j over the steps played. The episode ends on a collision of the
+simulated ego box with a logged agent, on being > 10 m from the route, on completion, or when the
+log runs out.
+
+Sources: HUGSIM's closed-loop benchmark (iLQR tracker, 0.25 s control, NC / TTC / COM, HD-score)
+as specified in eco_jax issue 6; nuPlan's iLQR via ``control.ilqr``.
+"""
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import emulate
+from ._types import Array, Bool, Float
+from .control import bicycle, burden, ilqr
+from .cost import Weights
+from .data.io import Log
+from .data.logs import history_from_log, interpolate_poses, windows_from_log
+from .frames import from_ego, to_ego
+from .metrics.collision import EGO_LENGTH, EGO_WIDTH, boxes_overlap
+from .metrics.hugsim import hugsim_comfort
+from .refine import refine
+
+CONTROL_PERIOD = 0.25  # s: HUGSIM's control step
+PLAN_DT = 0.5  # s: the plan period (and the tracker's discretisation)
+TTC_HORIZONS = (0.5, 1.0)  # s: constant-velocity look-ahead of the TTC check
+OFF_ROUTE = 10.0  # m: the episode ends beyond this distance from the route
+COMPLETE = 0.9  # fraction of the route that counts as complete
+MIN_ROUTE = 10.0  # m: scenes whose logged route is shorter are skipped by the table (parked)
+SEARCH_WINDOW = 2.0  # s: route-projection search around the expected route time
+STATE_STEP = 0.1  # s: log sampling used to estimate a logged speed and steering angle
+PROFILES = {  # emulator noise profiles of the table: scale factors of EmulatorProfile()
+    "low": 0.5,
+    "default": 1.0,
+    "high": 2.0,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static closed-loop settings (changing them recompiles)."""
+
+    n: int = 6  # plan waypoints
+    k: int = 2  # ECO history poses
+    use_eco: bool = False
+    perfect: bool = False  # True: the plan is the route future itself (no emulator noise)
+    max_steps: int = 80  # 20 s of control at 0.25 s
+    ego_length: float = EGO_LENGTH  # m
+    ego_width: float = EGO_WIDTH  # m
+    tracker: ilqr.IlqrConfig = ilqr.IlqrConfig()
+
+
+class Scene(NamedTuple):
+    """One log as padded arrays (a pytree, so scenes stack and vmap).
+
+    Attributes:
+        times: (T,) s, increasing; padded frames continue at the log's rate.
+        ego: (T, 3) logged ego poses (padded with the last one).
+        t_end: () s, last real log time.
+        agent_pose: (A, T, 3); agent_vel: (A, T, 2) m/s world; agent_valid: (A, T);
+        agent_size: (A, 2) length, width (padded agents never valid).
+        route_s: (T,) m, arc length of the logged route from its start.
+    """
+
+    times: Float[Array, "T"]
+    ego: Float[Array, "T 3"]
+    t_end: Float[Array, ""]
+    agent_pose: Float[Array, "A T 3"]
+    agent_vel: Float[Array, "A T 2"]
+    agent_valid: Bool[Array, "A T"]
+    agent_size: Float[Array, "A 2"]
+    route_s: Float[Array, "T"]
+
+
+class Episode(NamedTuple):
+    """Per-episode results (leading batch dims under vmap).
+
+    Attributes:
+        score: HD-style score RC * mean step score.
+        rc: route completion in [0, 1] (1 once >= 90%).
+        nc, ttc, com: means over the steps played.
+        steps: steps played; collided / off_route / completed: how the episode ended.
+        poses: (max_steps + 1, 3) executed world poses (frozen after the end).
+    """
+
+    score: Array
+    rc: Array
+    nc: Array
+    ttc: Array
+    com: Array
+    steps: Array
+    collided: Array
+    off_route: Array
+    completed: Array
+    poses: Array
+
+
+def scene_from_log(log: Log, length: int | None = None, agents: int | None = None) -> Scene:
+    """Pad a log to `length` frames and `agents` agents (numpy; last frame repeated)."""
+    t = np.asarray(log.times, float)
+    T, A = len(t), log.agent_pose.shape[0]
+    length, agents = length or T, agents or A
+    rate = float(np.median(np.diff(t)))
+    times = np.concatenate([t, t[-1] + rate * np.arange(1, length - T + 1)])
+    pad_t = lambda a: np.concatenate([a, np.repeat(a[..., -1:, :], length - T, axis=-2)], -2)  # noqa: E731
+    ego = pad_t(np.asarray(log.ego_pose, float))
+    ap = np.zeros((agents, length, 3))
+    av = np.zeros((agents, length), bool)
+    asz = np.ones((agents, 2))
+    vel = np.zeros((agents, length, 2))
+    if A:
+        ap[:A] = pad_t(np.asarray(log.agent_pose, float))
+        valid = np.asarray(log.agent_valid, bool)
+        av[:A] = np.concatenate([valid, np.repeat(valid[:, -1:], length - T, 1)], 1)
+        asz[:A] = log.agent_size
+        g = np.gradient(np.asarray(log.agent_pose, float)[..., :2], t, axis=1)
+        g = np.where(valid[..., None], g, 0.0)
+        vel[:A] = pad_t(g)
+    seg = np.linalg.norm(np.diff(ego[:, :2], axis=0), axis=-1)
+    route_s = np.concatenate([[0.0], np.cumsum(seg)])
+    return Scene(times, ego, np.asarray(t[-1]), ap, vel, av, asz, route_s)
+
+
+def stack_scenes(logs: list[Log]) -> Scene:
+    """Pad every log to the longest one and stack them: a Scene with a leading scene axis."""
+    length = max(len(g.times) for g in logs)
+    agents = max(1, max(g.agent_pose.shape[0] for g in logs))
+    scenes = [scene_from_log(g, length, agents) for g in logs]
+    return Scene(*(np.stack(f) for f in zip(*scenes, strict=True)))
+
+
+def logged_state(times, poses, t, max_steer: float = ilqr.IlqrParams().max_steer):
+    """Logged (x, y, theta, v, delta) at time t: speed and steering from 0.1 s differences."""
+    q, _ = interpolate_poses(times, poses, t + STATE_STEP * jnp.arange(3, dtype=poses.dtype))
+    s = bicycle.inverse(q, STATE_STEP).states[0]
+    return s.at[4].set(jnp.clip(s[4], -max_steer, max_steer))
+
+
+def _route_at(scene: Scene, tau):
+    tau = jnp.minimum(tau, scene.t_end)
+    q, _ = interpolate_poses(scene.times, scene.ego, jnp.atleast_1d(tau))
+    return q
+
+
+def _project(scene: Scene, p, tau_guess):
+    """Route time of the point of the route nearest to p, near tau_guess (segment projection)."""
+    a, b = scene.ego[:-1, :2], scene.ego[1:, :2]
+    d = b - a
+    len2 = jnp.sum(d**2, -1)
+    u = jnp.clip(jnp.sum((p[None, :] - a) * d, -1) / jnp.maximum(len2, 1e-12), 0.0, 1.0)
+    dist = jnp.linalg.norm(a + u[:, None] * d - p[None, :], axis=-1)
+    t0, t1 = scene.times[:-1], scene.times[1:]
+    near = (jnp.abs(t0 - tau_guess) <= SEARCH_WINDOW) & (t0 < scene.t_end)
+    j = jnp.argmin(jnp.where(near, dist, jnp.inf))
+    return t0[j] + u[j] * (t1[j] - t0[j]), dist[j]
+
+
+def _agents_at(scene: Scene, t: Float[Array, "N"]):
+    """World agent boxes (N, A, 5), velocities (N, A, 2), valid (N, A) at the nearest frames."""
+    idx = jnp.argmin(jnp.abs(scene.times[None, :] - t[:, None]), axis=-1)
+    pose = jnp.moveaxis(scene.agent_pose[:, idx], 0, 1)
+    vel = jnp.moveaxis(scene.agent_vel[:, idx], 0, 1)
+    valid = jnp.moveaxis(scene.agent_valid[:, idx], 0, 1)
+    size = jnp.broadcast_to(scene.agent_size[None], pose.shape[:2] + (2,))
+    return jnp.concatenate([pose, size], -1), vel, valid
+
+
+def _plan_scores(plan, origin, t_now, scene: Scene, config: LoopConfig):
+    """NC, TTC, COM of one ego-frame plan (N, 3) issued at world pose `origin` and time t_now."""
+    n = plan.shape[0]
+    t = t_now + PLAN_DT * jnp.arange(1, n + 1, dtype=plan.dtype)
+    boxes, vel, valid = _agents_at(scene, t)
+    world = from_ego(plan, origin)
+    size = jnp.asarray([config.ego_length, config.ego_width], plan.dtype)
+    ego = jnp.concatenate([world, jnp.broadcast_to(size, (n, 2))], -1)
+    prev = jnp.concatenate([origin[None, :2], world[:-1, :2]], 0)
+    ego_v = (world[:, :2] - prev) / PLAN_DT  # (N, 2) world velocity of each waypoint
+
+    def hits(shift):
+        e = ego.at[:, :2].add(shift * ego_v)
+        a = boxes.at[..., :2].add(shift * vel)
+        return jnp.any(boxes_overlap(e[:, None, :], a) & valid)
+
+    nc = 1.0 - hits(0.0).astype(plan.dtype)
+    ttc_hit = jnp.any(jnp.stack([hits(h) for h in TTC_HORIZONS]))
+    ttc = 1.0 - ttc_hit.astype(plan.dtype)
+    com = hugsim_comfort(plan, "hugsim", PLAN_DT)
+    return nc, ttc, com
+
+
+def run_episode(
+    scene: Scene,
+    key: Array,
+    profile: emulate.EmulatorProfile,
+    weights: Weights,
+    config: LoopConfig,
+    t_start: float = 0.0,
+) -> Episode:
+    """Play one closed-loop episode on one (padded) scene; jit/vmap-able (see Notation).
+
+    Args:
+        scene: a padded log (``scene_from_log``).
+        key: ``jax.random.key`` of the emulated policy.
+        profile: the emulator's noise (ignored when ``config.perfect``).
+        weights: ECO weights (used when ``config.use_eco``).
+        config: static settings.
+        t_start: s, log time of the first step.
+
+    Returns:
+        Episode.
+    """
+    dtype = scene.ego.dtype
+    steps = config.max_steps
+    h = CONTROL_PERIOD
+    buf_t = t_start + h * jnp.arange(steps + 1, dtype=dtype)
+    s0 = logged_state(scene.times, scene.ego, jnp.asarray(t_start, dtype))
+    tau0, _ = _project(scene, s0[:2], t_start)
+    s_start = jnp.interp(tau0, scene.times, scene.route_s)
+    s_total = jnp.interp(scene.t_end, scene.times, scene.route_s) - s_start
+    buf0 = jnp.broadcast_to(s0[:3], (steps + 1, 3))
+
+    def body(carry, j):
+        state, tau, poses, done, sums, ends, last_progress = carry
+        t_now = buf_t[j]
+        pose = state[:3]
+        route = _route_at(scene, tau + PLAN_DT * jnp.arange(1, config.n + 1, dtype=dtype))
+        future = to_ego(route, pose)
+        if config.perfect:
+            plan = future
+        else:
+            plan = emulate.emulate_plans(
+                jax.random.fold_in(key, j), future, 1, profile, dt=PLAN_DT
+            )[0]
+        if config.use_eco:
+            hist, mask = history_from_log(buf_t, poses, t_now, K=config.k, dt=PLAN_DT)
+            plan = refine(plan[None], hist[None], mask[None], weights=weights, dt=PLAN_DT).poses[0]
+        nc, ttc, com = _plan_scores(plan, pose, t_now, scene, config)
+        res = ilqr.track(plan, state[3], state[4], dt=PLAN_DT, config=config.tracker)
+        nxt = bicycle.step(state, res.inputs[0], h)
+        max_steer = ilqr.IlqrParams().max_steer
+        nxt = nxt.at[4].set(jnp.clip(nxt[4], -max_steer, max_steer))
+        tau_n, off = _project(scene, nxt[:2], tau + h)
+        tau_n = jnp.maximum(tau_n, tau)  # progress never goes back
+        boxes, _, valid = _agents_at(scene, jnp.atleast_1d(t_now + h))
+        me = jnp.concatenate([nxt[:3], jnp.asarray([config.ego_length, config.ego_width], dtype)])
+        collided = jnp.any(boxes_overlap(me[None, None], boxes) & valid)
+        progress = (jnp.interp(tau_n, scene.times, scene.route_s) - s_start) / jnp.maximum(
+            s_total, 1e-9
+        )
+        completed = (progress >= COMPLETE) | (s_total < 1e-3)
+        off_route = off > OFF_ROUTE
+        timeout = t_now + h >= scene.t_end - 1e-6
+        live = ~done
+        w = live.astype(dtype)
+        step_score = nc * (5.0 * ttc + 2.0 * com) / 7.0
+        sums = sums + w * jnp.stack([step_score, nc, ttc, com, jnp.ones_like(nc)])
+        ends = jnp.where(live, jnp.stack([collided, off_route, completed]), ends)
+        progress = jnp.where(live, progress, last_progress)
+        state = jnp.where(live, nxt, state)
+        tau = jnp.where(live, tau_n, tau)
+        later = (jnp.arange(steps + 1) > j)[:, None] & live
+        poses = jnp.where(later, jnp.broadcast_to(state[:3], poses.shape), poses)
+        done = done | collided | off_route | completed | timeout
+        return (state, tau, poses, done, sums, ends, progress), None
+
+    carry = (s0, tau0, buf0, jnp.asarray(False), jnp.zeros(5, dtype), jnp.zeros(3, bool))
+    carry = carry + (jnp.zeros((), dtype),)
+    (_, _, poses, _, sums, ends, progress), _ = jax.lax.scan(body, carry, jnp.arange(steps))
+    count = jnp.maximum(sums[4], 1.0)
+    completed = ends[2]
+    rc = jnp.where(completed, 1.0, jnp.clip(progress, 0.0, 1.0))
+    return Episode(
+        score=rc * sums[0] / count,
+        rc=rc,
+        nc=sums[1] / count,
+        ttc=sums[2] / count,
+        com=sums[3] / count,
+        steps=sums[4].astype(jnp.int32),
+        collided=ends[0],
+        off_route=ends[1],
+        completed=completed,
+        poses=poses,
+    )
+
+
+def _episode_fn(config: LoopConfig, weights: Weights):
+    def one(scene, key, profile):
+        return run_episode(scene, key, profile, weights, config)
+
+    # scenes x seeds in one call: vmap over seeds inside, scenes outside
+    inner = jax.vmap(one, in_axes=(None, 0, None))
+    return jax.jit(jax.vmap(inner, in_axes=(0, None, None)))
+
+
+def scaled_profile(scale: float) -> emulate.EmulatorProfile:
+    """EmulatorProfile() with every noise magnitude multiplied by `scale` (shape fields kept)."""
+    p = emulate.EmulatorProfile()
+    return p._replace(
+        lon_std=p.lon_std * scale,
+        lat_std=p.lat_std * scale,
+        lon_jitter=p.lon_jitter * scale,
+        lat_jitter=p.lat_jitter * scale,
+        heading_std=p.heading_std * scale,
+    )
+
+
+def moving_logs(logs: list[Log], min_route: float = MIN_ROUTE) -> list[Log]:
+    """The logs whose ego route is at least `min_route` metres long (parked scenes dropped)."""
+    out = []
+    for g in logs:
+        length = np.sum(np.linalg.norm(np.diff(np.asarray(g.ego_pose)[:, :2], axis=0), axis=-1))
+        if length >= min_route:
+            out.append(g)
+    return out
+
+
+def run_closed_loop_table(
+    logs: list[Log],
+    *,
+    seeds: tuple[int, ...] = (0, 1, 2),
+    profiles: dict[str, float] | None = None,
+    weights: Weights = Weights(),
+    config: LoopConfig = LoopConfig(),
+) -> list[dict]:
+    """Closed loop on every moving log, with and without ECO, per emulator profile.
+
+    All scenes and seeds of one (profile, ECO) cell run in one jitted, vmapped call.
+
+    Args:
+        logs: loaded logs with agents (e.g. ``data.io.load_logs(dir, "nuscenes_*.npz")``);
+            logs with a route shorter than ``MIN_ROUTE`` are skipped.
+        seeds: emulator seeds; each seed is one episode per scene.
+        profiles: name -> noise scale of ``EmulatorProfile()`` (default ``PROFILES``).
+        weights: ECO weights.
+        config: closed-loop settings (``use_eco`` is set per row).
+
+    Returns:
+        One dict per (profile, eco) with the mean and std over seeds of the per-seed means over
+        scenes of score, rc, nc, ttc, com, plus counts, collisions and wall time.
+    """
+    import time
+
+    profiles = PROFILES if profiles is None else profiles
+    logs = moving_logs(logs)
+    scenes = stack_scenes(logs)
+    scenes = Scene(*(jnp.asarray(a) for a in scenes))
+    keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
+    rows = []
+    for eco_on in (False, True):
+        fn = _episode_fn(dataclasses.replace(config, use_eco=eco_on), weights)
+        for name, scale in profiles.items():
+            t0 = time.perf_counter()
+            ep = fn(scenes, keys, scaled_profile(scale))
+            ep = Episode(*(np.asarray(a) for a in ep))
+            wall = time.perf_counter() - t0
+            row = {"profile": name, "scale": scale, "eco": eco_on, "scenes": len(logs)}
+            row["seeds"] = len(seeds)
+            for f in ("score", "rc", "nc", "ttc", "com"):
+                per_seed = getattr(ep, f).mean(axis=0)  # (seeds,) mean over scenes
+                row[f] = float(per_seed.mean())
+                row[f + "_std"] = float(per_seed.std())
+            row["collisions"] = int(ep.collided.sum())
+            row["off_route"] = int(ep.off_route.sum())
+            row["completed"] = float(ep.completed.mean())
+            row["wall_s"] = wall
+            rows.append(row)
+    rows.sort(key=lambda r: (list(profiles).index(r["profile"]), r["eco"]))
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """Plain-text table of ``run_closed_loop_table`` rows (mean +/- std over seeds)."""
+    head = f"{'profile':<9}{'ECO':<5}{'HD-score':>16}{'RC':>16}{'NC':>16}{'TTC':>16}{'COM':>16}"
+    head += f"{'coll':>6}{'off':>5}{'wall s':>8}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        cells = "".join(
+            f"{r[f]:>9.3f} +/-{r[f + '_std']:.3f}" for f in ("score", "rc", "nc", "ttc", "com")
+        )
+        lines.append(
+            f"{r['profile']:<9}{'yes' if r['eco'] else 'no':<5}{cells}"
+            f"{r['collisions']:>6}{r['off_route']:>5}{r['wall_s']:>8.1f}"
+        )
+    lines.append(
+        "HD-score = RC * mean_t NC (5 TTC + 2 COM) / 7; no drivable-area term (no map in the logs)."
+    )
+    return "\n".join(lines)
+
+
+class BurdenReplay(NamedTuple):
+    """Paired controller burdens of base and ECO plans on real windows (numpy, P pairs).
+
+    Attributes:
+        base, eco: ``control.burden.Burden`` with (P,) fields.
+        speed: (P,) m/s, the logged speed of each pair's state.
+    """
+
+    base: burden.Burden
+    eco: burden.Burden
+    speed: np.ndarray
+
+
+def burden_replay(
+    logs: list[Log],
+    *,
+    seed: int = 0,
+    samples: int = 4,
+    scale: float = 1.0,
+    n: int = 6,
+    k: int = 2,
+    stride: float = 0.5,
+    weights: Weights = Weights(),
+    control_period: float = CONTROL_PERIOD,
+) -> BurdenReplay:
+    """The paper's controller-burden replay on real windows with emulated plans.
+
+    Every window of every log (``windows_from_log``, period ``PLAN_DT``) gets `samples` emulated
+    plans; each is refined by ECO with the window's logged history, and both are tracked from the
+    logged state (``logged_state``) by HUGSIM's iLQR.
+
+    Args:
+        logs: loaded logs.
+        seed: emulator seed.
+        samples: emulated plans per window.
+        scale: emulator noise scale (``scaled_profile``).
+        n: plan waypoints; k: history poses; stride: seconds between windows.
+        weights: ECO weights.
+        control_period: how long the first input is held, seconds.
+
+    Returns:
+        BurdenReplay with P = windows x samples pairs.
+    """
+    hist, mask, fut, state = [], [], [], []
+    for g in logs:
+        w = windows_from_log(g.times, g.ego_pose, K=k, N=n, dt=PLAN_DT, stride=stride)
+        times, poses = jnp.asarray(g.times), jnp.asarray(g.ego_pose)
+        state.append(np.asarray(jax.vmap(lambda t: logged_state(times, poses, t))(w.t_now)))  # noqa: B023
+        hist.append(np.asarray(w.history))
+        mask.append(np.asarray(w.history_mask))
+        fut.append(np.asarray(w.future))
+    hist, mask, fut, state = (np.concatenate(a) for a in (hist, mask, fut, state))
+    plans = emulate.emulate_batch(
+        jax.random.key(seed), jnp.asarray(fut), samples, scaled_profile(scale), dt=PLAN_DT
+    )
+    plans = np.asarray(plans).reshape(-1, n, 3)
+    rep = lambda a: np.repeat(a, samples, axis=0)  # noqa: E731
+    hist, mask, state = rep(hist), rep(mask), rep(state)
+    eco = refine(plans, hist, mask, weights=weights, dt=PLAN_DT).poses
+    fn = jax.jit(
+        jax.vmap(
+            lambda p, v, d: burden.controller_burden(
+                p, v, d, dt=PLAN_DT, control_period=control_period
+            )
+        )
+    )
+    dtype = jnp.asarray(state).dtype
+    v, d = jnp.asarray(state[:, 3], dtype), jnp.asarray(state[:, 4], dtype)
+    base_b = fn(jnp.asarray(plans, dtype), v, d)
+    eco_b = fn(jnp.asarray(eco, dtype), v, d)
+    to_np = lambda b: burden.Burden(*(np.asarray(a) for a in b))  # noqa: E731
+    return BurdenReplay(to_np(base_b), to_np(eco_b), np.asarray(state[:, 3]))

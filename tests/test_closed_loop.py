@@ -1,0 +1,129 @@
+"""closed_loop: route projection, plan scores on hand-built scenes, history buffer, real runs."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from eco_jax import closed_loop as cl
+from eco_jax import emulate, history_from_log
+from eco_jax.cost import Weights
+from eco_jax.data.io import Log
+
+from . import helpers
+
+SPEED = 8.0  # m/s of the synthetic straight log
+
+
+def _straight_log(agents=()):
+    """10 s at 10 Hz driving along +x at SPEED; agents = (x, y, theta, vx, vy, length, width)."""
+    t = np.arange(101) * 0.1
+    ego = np.stack([SPEED * t, 0 * t, 0 * t], -1)
+    ap, av, asz = [], [], []
+    for x, y, th, vx, vy, ln, wd in agents:
+        ap.append(np.stack([x + vx * t, y + vy * t, th + 0 * t], -1))
+        av.append(np.ones_like(t, bool))
+        asz.append([ln, wd])
+    a = len(agents)
+    ap = np.asarray(ap).reshape(a, len(t), 3)
+    av = np.asarray(av, bool).reshape(a, len(t))
+    return Log("straight", t, ego, np.ones_like(t, bool), ap, av, np.asarray(asz).reshape(a, 2), {})
+
+
+def _scene(agents=()):
+    return cl.Scene(*(jnp.asarray(a) for a in cl.scene_from_log(_straight_log(agents))))
+
+
+def test_scene_padding():
+    log = _straight_log([(20.0, 3.0, 0.0, 0.0, 0.0, 4.0, 2.0)])
+    sc = cl.scene_from_log(log, length=120, agents=3)
+    assert sc.times.shape == (120,) and sc.agent_pose.shape == (3, 120, 3)
+    assert np.all(np.diff(sc.times) > 0)
+    np.testing.assert_array_equal(sc.ego[101:], np.repeat(log.ego_pose[-1:], 19, 0))
+    assert not sc.agent_valid[1:].any() and sc.agent_valid[0].all()
+    np.testing.assert_allclose(sc.route_s[100], SPEED * 10.0)
+    np.testing.assert_allclose(sc.agent_vel[0], 0.0, atol=1e-9)
+
+
+def test_project_on_straight_route():
+    sc = _scene()
+    proj = jax.jit(cl._project)
+    tau, off = proj(sc, jnp.array([20.0, 1.5]), 2.0)  # 20 m along, 1.5 m to the left
+    np.testing.assert_allclose([tau, off], [20.0 / SPEED, 1.5], atol=1e-9)
+    tau, off = proj(sc, jnp.array([41.0, -3.0]), 5.0)
+    np.testing.assert_allclose([tau, off], [41.0 / SPEED, 3.0], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "agent, nc, ttc",
+    [
+        (None, 1.0, 1.0),
+        ((12.0, 0.0, 0.0, 0.0, 0.0, 4.0, 1.8), 0.0, 0.0),  # parked on waypoint 2 (t = 1.5 s)
+        # parked 6 m past the last waypoint: only the 1 s constant-velocity look-ahead reaches it
+        ((30.0, 0.0, 0.0, 0.0, 0.0, 4.0, 1.8), 1.0, 0.0),
+        ((8.0, 5.0, 0.0, 0.0, 0.0, 4.0, 1.8), 1.0, 1.0),  # parked 5 m to the side
+        # oncoming at 8 m/s: 14 m apart at the last waypoint (3 s), 2 m of overlap at 3 s + 1 s;
+        # an agent frozen at its 3 s pose would be missed (6 m gap), so its velocity is used
+        ((62.0, 0.0, np.pi, -8.0, 0.0, 4.0, 1.8), 1.0, 0.0),
+    ],
+)
+def test_plan_scores_hand_built(agent, nc, ttc):
+    sc = _scene([] if agent is None else [agent])
+    plan = jnp.asarray(helpers.arc(6, speed=SPEED, yaw_rate=0.0))  # waypoints at 4, 8, .. 24 m
+    scores = jax.jit(cl._plan_scores, static_argnums=4)(
+        plan, jnp.zeros(3), 0.0, sc, cl.LoopConfig()
+    )
+    np.testing.assert_allclose(scores, [nc, ttc, 1.0])
+
+
+def test_history_buffer_matches_history_from_log(x64):
+    # the loop keeps executed poses in a fixed buffer whose future rows hold the current pose;
+    # history_from_log on it must give the executed poses 0.5 s and 1 s ago in the current frame
+    rng = np.random.default_rng(0)
+    poses = np.cumsum(rng.normal([2.0, 0.1, 0.02], 0.1, (9, 3)), axis=0)
+    times = 0.25 * np.arange(9)
+    hist = jax.jit(lambda b, t: history_from_log(times, b, t, K=2, dt=0.5))
+    for j in (0, 1, 3, 6):
+        buf = poses.copy()
+        buf[j + 1 :] = poses[j]
+        got, mask = hist(jnp.asarray(buf), times[j])
+        np.testing.assert_array_equal(mask, [j >= 4, j >= 2])
+        for row, back in ((0, 4), (1, 2)):
+            if j >= back:
+                d = poses[j - back] - poses[j]
+                c, s_ = np.cos(poses[j, 2]), np.sin(poses[j, 2])
+                want = [c * d[0] + s_ * d[1], -s_ * d[0] + c * d[1], d[2]]
+                np.testing.assert_allclose(got[row], want, atol=1e-12)
+
+
+def test_format_table():
+    row = {f: 0.5 for f in ("score", "rc", "nc", "ttc", "com")}
+    row.update({f + "_std": 0.1 for f in ("score", "rc", "nc", "ttc", "com")})
+    row.update(profile="default", eco=True, collisions=0, off_route=1, wall_s=2.0)
+    text = cl.format_table([row])
+    assert "HD-score" in text and "default" in text and "drivable" in text
+
+
+@functools.cache
+def _perfect_fn():
+    cfg = cl.LoopConfig(perfect=True)
+    return jax.jit(
+        lambda s: cl.run_episode(s, jax.random.key(0), emulate.EmulatorProfile(), Weights(), cfg)
+    )
+
+
+@pytest.mark.slow
+def test_perfect_policy_completes_real_scene(x64):
+    # a noise-free policy (the logged route itself) on a real nuScenes scene with 23 agents
+    (log,) = helpers.real_logs("nuscenes_scene-0061.npz")
+    sc = cl.Scene(*(jnp.asarray(a) for a in cl.scene_from_log(log)))
+    ep = _perfect_fn()(sc)
+    assert bool(ep.completed) and not bool(ep.collided) and not bool(ep.off_route)
+    np.testing.assert_allclose([ep.rc, ep.com, ep.nc, ep.ttc, ep.score], 1.0)
+    # the executed path stays on the logged route
+    played = np.asarray(ep.poses)[: int(ep.steps) + 1, :2]
+    route = np.asarray(log.ego_pose)[:, :2]
+    dist = np.min(np.linalg.norm(played[:, None] - route[None], axis=-1), axis=1)
+    assert dist.max() < 1.0
