@@ -14,6 +14,10 @@ Notation (one plan of N waypoints, recorded future f_i = (p_i, theta_i), i = 0 .
     p'_i = p_i + g env_i [(s_lon e^lon_i + r_lon j^lon_i) t_i + (s_lat e^lat_i + r_lat j^lat_i) n_i]
     plan theta'_i = heading of the noisy segment p'_{i-1} -> p'_i + s_head eta_i,  eta ~ N(0, 1)
 g = min(1, mean recorded speed / speed_scale) + 0.2, so a parked car gets little noise.
+
+Named profiles (``PROFILES``: ``vavam_like``, ``uniad_like``, ``regression_like``, ``steps_k``) are
+emulations calibrated to a base kinematic deficit by measurement; docs/profiles.md lists each one's
+measured deficit.
 """
 
 import functools
@@ -106,3 +110,49 @@ def emulate_batch(
     """``emulate_plans`` for each of W futures, with independent keys (W, S, N, 3)."""
     keys = jax.random.split(key, futures.shape[0])
     return jax.vmap(lambda k, f: emulate_plans(k, f, num_samples, profile, dt=dt))(keys, futures)
+
+
+# Named profiles: emulated stand-ins for published policies' sampling noise, calibrated by
+# measurement (docs/profiles.md): the kinematic deficit of their plans at the "paper" limits on
+# the bundled nuScenes windows (K = 2, N = 6, dt = 0.5 s, stride 0.5 s, 8 samples per window,
+# jax.random.key(0)). They are emulations, not the policies: only the base deficit is matched.
+STEPS_REFERENCE = 10  # sampler steps the generative profile stands for
+
+
+def _steps_profile(base: EmulatorProfile, steps: int) -> EmulatorProfile:
+    """A generative profile at `steps` sampler steps: incoherent noise x sqrt(10 / steps)."""
+    f = (STEPS_REFERENCE / steps) ** 0.5
+    return base._replace(
+        lon_jitter=base.lon_jitter * f,
+        lat_jitter=base.lat_jitter * f,
+        heading_std=base.heading_std * f,
+    )
+
+
+_VAVAM_LIKE = EmulatorProfile(  # generative (the paper's VaVAM: 44 % deficit, 8 samples)
+    lon_std=0.499, lat_std=0.333, lon_jitter=0.291, lat_jitter=0.208, heading_std=0.0416
+)
+
+PROFILES = {
+    "vavam_like": _VAVAM_LIKE,  # measured 44.0 % (bundled sample)
+    "uniad_like": EmulatorProfile(  # mid (the paper's UniAD: 16 %); measured 16.0 %
+        lon_std=0.644,
+        lat_std=0.429,
+        lon_jitter=0.129,
+        lat_jitter=0.0858,
+        heading_std=0.0215,
+        length_scale=2.0,
+    ),
+    "regression_like": EmulatorProfile(  # regression planners (LTF, VAD, DrivoR); measured 3.0 %
+        lon_std=0.595,
+        lat_std=0.357,
+        lon_jitter=0.0476,
+        lat_jitter=0.0357,
+        heading_std=0.0119,
+        length_scale=2.5,
+    ),
+    "steps_2": _steps_profile(_VAVAM_LIKE, 2),  # measured 70.7 %
+    "steps_5": _steps_profile(_VAVAM_LIKE, 5),  # measured 57.0 %
+    "steps_10": _steps_profile(_VAVAM_LIKE, 10),  # = vavam_like, measured 44.0 %
+    "steps_20": _steps_profile(_VAVAM_LIKE, 20),  # measured 30.9 %
+}

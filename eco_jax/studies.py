@@ -1,0 +1,502 @@
+"""The paper's studies, each one compiled call over (weights or variants) x plans x samples.
+
+Notation (W windows of real logs, S emulated samples per window, N waypoints, G grid cells)
+    plans     x0 (W, S, N, 3): ``emulate`` profile samples around each recorded future g (W, N, 3)
+    refined   x* = ECO(x0; w, boundary), via ``refine`` (or the same solver on stacked Problems)
+    deficit   mean over plans of ``metrics.deficit`` (limits "paper" unless configured)
+    COM       mean over plans of ``metrics.hugsim_comfort`` (limits "hugsim")
+    dADE/dFDE mean paired change against g (metres, negative = closer to the recorded future)
+
+Studies (ECO paper):
+    ``weight_sweep``       grid over (w_s, w_c, w_d): deficit, dADE/dFDE, COM, objective, iterations
+    ``multi_sample``       Fig. 3b: per-index violation rate of one sample, of the per-index mean of
+                           the S samples, and of one sample after ECO
+    ``boundary_ablation``  Table II: the four (start, end) variants, stacked as masks, one solve
+    ``operator_ladder``    Fig. 6: ``operators`` vs ECO under the same boundary conditions
+    ``deficit_law``        Fig. 5: base deficit vs improvement across ``emulate.PROFILES``, Spearman
+
+Every study returns a ``StudyResult``: numpy arrays, a tidy table (one row per cell / variant /
+index / profile), ``dataclasses.asdict(config)`` and the weights grid, so any table can be rebuilt.
+The emulated plans are an emulation of policies' sampling noise (``emulate``), not policy outputs.
+"""
+
+import contextlib
+import dataclasses
+import functools
+import itertools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.stats
+
+from . import emulate, metrics, operators
+from .boundary import ENDS, STARTS, Boundary, make_problem
+from .cost import Weights, eco_objective
+from .data.logs import windows_from_log
+from .refine import refine
+from .solvers import gauss_newton, lbfgs
+
+PAPER_WEIGHTS = Weights(3.0, 8.0, 0.05)
+SWEEP_FACTORS = (1.0 / 3.0, 1.0, 3.0)  # x each paper weight
+SWEEP_FREEZE_WD = (0.5, 1.0, 5.0)  # w_d values where deviation freezes the plan
+PAPER_ORDER = (  # the paper's closed-loop ordering of the boundary variants, best first
+    ("history", "pinned"),
+    ("first_waypoint", "pinned"),
+    ("history", "free"),
+    ("first_waypoint", "free"),
+)
+LAW_PROFILES = ("regression_like", "uniad_like", "steps_20", "vavam_like", "steps_5", "steps_2")
+ENSEMBLE_DEPTH = 4  # plans per temporal ensemble (the current one and 3 earlier)
+_LOG_TIME_OFFSET = 1e6  # s: separates the logs' clocks so windows of two logs never overlap
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Static settings shared by the studies (changing one may recompile).
+
+    Attributes:
+        n: plan waypoints N.
+        k: history poses K.
+        dt: waypoint period, s.
+        stride: seconds between windows (= dt so that consecutive plans overlap).
+        samples: S, emulated plans per window.
+        seed: the emulator's ``jax.random.key(seed)``.
+        profile: name in ``emulate.PROFILES``.
+        max_windows: keep the first windows only (None: all).
+        limits: deficit limits preset.
+        com_limits: HUGSIM COM limits preset.
+        solver: ``refine`` solver ("lm" or "lbfgs").
+        dtype: "float64" or "float32".
+    """
+
+    n: int = 6
+    k: int = 2
+    dt: float = 0.5
+    stride: float = 0.5
+    samples: int = 8
+    seed: int = 0
+    profile: str = "vavam_like"
+    max_windows: int | None = None
+    limits: str = "paper"
+    com_limits: str = "hugsim"
+    solver: str = "lm"
+    dtype: str = "float64"
+
+
+class StudyInputs(NamedTuple):
+    """Windows of real logs (numpy).
+
+    Attributes:
+        history: (W, K, 3) executed poses, each window's ego frame.
+        history_mask: (W, K) bool.
+        future: (W, N, 3) recorded futures (ground truth).
+        origin: (W, 3) world pose of each window's ego frame.
+        t_now: (W,) s, window times, logs separated by ``_LOG_TIME_OFFSET``.
+    """
+
+    history: np.ndarray
+    history_mask: np.ndarray
+    future: np.ndarray
+    origin: np.ndarray
+    t_now: np.ndarray
+
+
+class StudyResult(NamedTuple):
+    """A study's output.
+
+    Attributes:
+        name: the study.
+        columns: table column names.
+        rows: table rows (tuples of Python scalars / strings).
+        arrays: named numpy arrays (per plan or per cell) from which the table is computed.
+        config: ``dataclasses.asdict(config)``.
+        weights: the weights grid, {"w_s": (G,), "w_c": (G,), "w_d": (G,)} numpy arrays.
+        notes: one-line findings (orderings, correlations), for printing.
+    """
+
+    name: str
+    columns: tuple
+    rows: list
+    arrays: dict
+    config: dict
+    weights: dict
+    notes: tuple = ()
+
+
+def _precision(dtype: str):
+    x64 = dtype == "float64" and not jax.config.jax_enable_x64
+    return jax.enable_x64(True) if x64 else contextlib.nullcontext()
+
+
+def study_inputs(logs, config: StudyConfig = StudyConfig()) -> StudyInputs:
+    """Cut (history, future) windows from loaded logs (``data.io.load_sample()`` etc.).
+
+    Args:
+        logs: sequence of ``data.io.Log`` (times, ego_pose, ...).
+        config: window settings (n, k, dt, stride, max_windows).
+
+    Returns:
+        StudyInputs with W windows, in float64.
+    """
+    parts = []
+    with _precision("float64"):
+        for j, log in enumerate(logs):
+            w = windows_from_log(
+                log.times, log.ego_pose, K=config.k, N=config.n, dt=config.dt, stride=config.stride
+            )
+            t = np.asarray(w.t_now, float) + j * _LOG_TIME_OFFSET
+            parts.append((w.history, w.history_mask, w.future, w.origin, t))
+    cat = [np.concatenate([np.asarray(p[i]) for p in parts]) for i in range(5)]
+    if config.max_windows is not None:
+        cat = [c[: config.max_windows] for c in cat]
+    return StudyInputs(*cat)
+
+
+def _emulate(inputs: StudyInputs, config: StudyConfig, profile: emulate.EmulatorProfile):
+    return emulate.emulate_batch(
+        jax.random.key(config.seed),
+        jnp.asarray(inputs.future, config.dtype),
+        config.samples,
+        profile,
+        dt=config.dt,
+    )
+
+
+def _broadcast(inputs: StudyInputs, shape: tuple, dtype):
+    """History and mask broadcast to `shape` + (K, ...); `shape` ends with (W, S)."""
+    k = inputs.history.shape[1]
+    lead = (1,) * (len(shape) - 2)
+    h = jnp.asarray(inputs.history, dtype).reshape(lead + (-1, 1, k, 3))
+    m = jnp.asarray(inputs.history_mask).reshape(lead + (-1, 1, k))
+    return jnp.broadcast_to(h, shape + (k, 3)), jnp.broadcast_to(m, shape + (k,))
+
+
+def _scores(raw, refined, history, mask, future, config: StudyConfig) -> dict:
+    """Per-plan metrics (arrays of the plans' batch shape) for raw and refined plans."""
+    g = jnp.broadcast_to(jnp.asarray(future, raw.dtype)[:, None], raw.shape)
+    return {
+        "deficit_before": metrics.deficit(raw, history, mask, config.dt, config.limits),
+        "deficit_after": metrics.deficit(refined, history, mask, config.dt, config.limits),
+        "com_before": metrics.hugsim_comfort(raw, config.com_limits, config.dt),
+        "com_after": metrics.hugsim_comfort(refined, config.com_limits, config.dt),
+        "dade": metrics.delta_ade(refined, raw, g),
+        "dfde": metrics.delta_fde(refined, raw, g),
+    }
+
+
+def _np(tree) -> dict:
+    return {k: np.asarray(v) for k, v in tree.items()}
+
+
+def default_grid() -> Weights:
+    """The sweep's default grid: every paper weight x {1/3, 1, 3} (27 cells), then w_d in
+    {0.5, 1, 5} at the paper's w_s, w_c (3 cells); (G,) leaves, G = 30."""
+    cells = [
+        (PAPER_WEIGHTS.w_s * a, PAPER_WEIGHTS.w_c * b, PAPER_WEIGHTS.w_d * c)
+        for a, b, c in itertools.product(SWEEP_FACTORS, repeat=3)
+    ]
+    cells += [(PAPER_WEIGHTS.w_s, PAPER_WEIGHTS.w_c, wd) for wd in SWEEP_FREEZE_WD]
+    return Weights(*(np.array(c) for c in zip(*cells, strict=True)))
+
+
+def product_grid(w_s, w_c, w_d) -> Weights:
+    """Every combination of the given values (a full-factorial grid); (G,) leaves."""
+    cells = list(itertools.product(np.atleast_1d(w_s), np.atleast_1d(w_c), np.atleast_1d(w_d)))
+    return Weights(*(np.array(c, float) for c in zip(*cells, strict=True)))
+
+
+def weight_sweep(
+    inputs: StudyInputs, config: StudyConfig = StudyConfig(), grid: Weights | None = None
+) -> StudyResult:
+    """ECO over a weights grid x windows x samples, in one ``refine`` call.
+
+    Args:
+        inputs: windows (``study_inputs``).
+        config: settings.
+        grid: (G,) leaves; None for ``default_grid()``.
+
+    Returns:
+        StudyResult with one row per cell: weights, deficit after, COM after, dADE, dFDE, mean
+        objective, median iterations, and max |x* - x0| (m, how far ECO moved the plans);
+        arrays of shape (G, W, S).
+    """
+    grid = default_grid() if grid is None else Weights(*(np.asarray(v, float) for v in grid))
+    g = len(grid.w_s)
+    with _precision(config.dtype):
+        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        shape = (g,) + plans.shape[:2]
+        x0 = jnp.broadcast_to(plans, shape + plans.shape[2:])
+        h, m = _broadcast(inputs, shape, plans.dtype)
+        w = Weights(
+            *(jnp.broadcast_to(jnp.asarray(v, plans.dtype)[:, None, None], shape) for v in grid)
+        )
+        res = refine(x0, h, m, weights=w, dt=config.dt, solver=config.solver, dtype=config.dtype)
+        arrays = _np(_scores(x0, res.poses, h, m, inputs.future, config))
+        moved = jnp.max(jnp.linalg.norm(res.poses[..., :2] - x0[..., :2], axis=-1), axis=-1)
+    arrays.update(
+        objective=np.asarray(res.objective),
+        iterations=np.asarray(res.iterations),
+        moved=np.asarray(moved),
+    )
+    columns = ("w_s", "w_c", "w_d", "deficit", "com", "dade_m", "dfde_m", "objective", "iters")
+    columns += ("max_move_m",)
+    rows = [("base", "", "", _mean(arrays["deficit_before"]), _mean(arrays["com_before"]))]
+    rows[0] += (0.0, 0.0, "", "", 0.0)
+    for i in range(g):
+        rows.append(
+            (float(grid.w_s[i]), float(grid.w_c[i]), float(grid.w_d[i]))
+            + tuple(_mean(arrays[k][i]) for k in ("deficit_after", "com_after", "dade", "dfde"))
+            + (_mean(arrays["objective"][i]), float(np.median(arrays["iterations"][i])))
+            + (_mean(arrays["moved"][i]),)
+        )
+    return StudyResult("sweep", columns, rows, arrays, dataclasses.asdict(config), _grid(grid))
+
+
+def _mean(a) -> float:
+    return float(np.mean(a))
+
+
+def _grid(w: Weights) -> dict:
+    return {k: np.atleast_1d(np.asarray(v, float)) for k, v in zip(Weights._fields, w, strict=True)}
+
+
+def multi_sample(
+    inputs: StudyInputs, config: StudyConfig = StudyConfig(), weights: Weights = PAPER_WEIGHTS
+) -> StudyResult:
+    """Per-index violation rates: one sample, the per-index mean of S samples, one after ECO.
+
+    "One sample" is averaged over the S samples (the expected single-sample rate); ECO refines
+    every sample in one ``refine`` call.
+
+    Returns:
+        StudyResult with one row per horizon index (and a row "all"); arrays ``single``,
+        ``mean``, ``eco`` of shape (N,).
+    """
+    with _precision(config.dtype):
+        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        h, m = _broadcast(inputs, plans.shape[:2], plans.dtype)
+        res = refine(plans, h, m, weights=weights, dt=config.dt, solver=config.solver)
+        lim = config.limits
+        single = metrics.violations(plans, h, m, config.dt, lim).any
+        mean = metrics.violations(metrics.mean_plan(plans), h[:, 0], m[:, 0], config.dt, lim).any
+        eco = metrics.violations(res.poses, h, m, config.dt, lim).any
+        arrays = {
+            "single": np.asarray(metrics.violation_profile(single)),
+            "mean": np.asarray(metrics.violation_profile(mean)),
+            "eco": np.asarray(metrics.violation_profile(eco)),
+        }
+    rows = [(i, *(float(arrays[k][i]) for k in ("single", "mean", "eco"))) for i in range(config.n)]
+    rows.append(("all", *(float(np.mean(arrays[k])) for k in ("single", "mean", "eco"))))
+    return StudyResult(
+        "samples", ("index", "single", "mean_of_S", "eco"), rows, arrays,
+        dataclasses.asdict(config), _grid(weights),
+    )  # fmt: skip
+
+
+def _solver_config(solver):
+    if isinstance(solver, gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig):
+        return solver
+    return (
+        gauss_newton.GaussNewtonConfig()
+        if solver in ("lm", "gauss_newton")
+        else lbfgs.LbfgsConfig()
+    )
+
+
+def _solve_problem(problem, weights, config):
+    """One ECO solve on a prepared Problem, reverted when not finite or worse (as ``refine``)."""
+    ref = problem.ref
+    j0 = eco_objective(ref, problem, weights)
+    if isinstance(config, gauss_newton.GaussNewtonConfig):
+        res = gauss_newton.solve(ref, problem, weights, config)
+    else:
+        res = lbfgs.solve(ref, problem, weights, config)
+    j1 = eco_objective(res.x, problem, weights)
+    keep = jnp.isfinite(j1) & jnp.all(jnp.isfinite(res.x)) & (j1 <= j0)
+    return jnp.where(keep, res.x, ref), res.num_steps
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _solve_variants(plans, history, mask, weights, config):
+    """All four boundary variants of every plan as stacked masks, one compiled solve."""
+    variants = [Boundary(s, e) for s in STARTS for e in ENDS]
+    problems = [
+        jax.vmap(lambda r, hh, mm, b=b: make_problem(r, hh, mm, b))(plans, history, mask)
+        for b in variants
+    ]
+    stacked = jax.tree.map(lambda *xs: jnp.concatenate(xs), *problems)
+    chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
+    x, steps = jax.lax.map(lambda p: _solve_problem(p, weights, config), stacked, batch_size=chunk)
+    v = len(variants)
+    return x.reshape((v,) + plans.shape), steps.reshape((v,) + plans.shape[:1])
+
+
+def boundary_ablation(
+    inputs: StudyInputs, config: StudyConfig = StudyConfig(), weights: Weights = PAPER_WEIGHTS
+) -> StudyResult:
+    """The four (start, end) variants in one compiled call; metrics use the real history.
+
+    Returns:
+        StudyResult, one row per variant (deficit, COM, dADE, dFDE, median iterations, offline
+        rank by deficit); notes say whether the offline ordering is the paper's closed-loop one.
+    """
+    variants = [(s, e) for s in STARTS for e in ENDS]
+    with _precision(config.dtype):
+        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        w, s = plans.shape[:2]
+        h, m = _broadcast(inputs, (w, s), plans.dtype)
+        flat = plans.reshape((w * s,) + plans.shape[2:])
+        wts = Weights(*(jnp.asarray(v, plans.dtype) for v in weights))
+        x, steps = _solve_variants(
+            flat, h.reshape(w * s, -1, 3), m.reshape(w * s, -1), wts, _solver_config(config.solver)
+        )
+        x = x.reshape((len(variants), w, s) + plans.shape[2:])
+        x0 = jnp.broadcast_to(plans, x.shape)
+        hv, mv = _broadcast(inputs, x.shape[:3], plans.dtype)
+        arrays = _np(_scores(x0, x, hv, mv, inputs.future, config))
+    arrays["iterations"] = np.asarray(steps).reshape(len(variants), w, s)
+    deficits = [_mean(arrays["deficit_after"][i]) for i in range(len(variants))]
+    rank = np.argsort(np.argsort(deficits)) + 1
+    rows = [
+        (f"{st}+{en}",)
+        + tuple(_mean(arrays[k][i]) for k in ("deficit_after", "com_after", "dade", "dfde"))
+        + (float(np.median(arrays["iterations"][i])), int(rank[i]))
+        for i, (st, en) in enumerate(variants)
+    ]
+    offline = tuple(variants[i] for i in np.argsort(deficits))
+    same = offline == PAPER_ORDER
+    note = (
+        "offline deficit ordering "
+        + " > ".join(f"{a}+{b}" for a, b in offline)
+        + (" matches" if same else " differs from")
+        + " the paper's closed-loop ordering "
+        + " > ".join(f"{a}+{b}" for a, b in PAPER_ORDER)
+    )
+    arrays["matches_paper_order"] = np.asarray(same)
+    columns = ("variant", "deficit", "com", "dade_m", "dfde_m", "iters", "rank")
+    return StudyResult(
+        "boundary", columns, rows, arrays, dataclasses.asdict(config), _grid(weights), (note,)
+    )
+
+
+OPERATOR_NAMES = ("raw", "spline", "savgol", "moving_average", "bicycle", "ensemble", "eco")
+
+
+@functools.partial(jax.jit, static_argnames=("dt",))
+def _apply_operators(plans, history, mask, origin, t_now, *, dt):
+    """The baseline operators on (W, S, N, 3) plans, stacked (5, W, S, N, 3)."""
+
+    def over_plans(fn):
+        per_window = jax.vmap(fn, in_axes=(0, None, None))
+        return jax.vmap(per_window)(plans, history, mask)
+
+    spline = over_plans(operators.smoothing_spline)
+    sg = over_plans(operators.savgol)
+    ma = over_plans(operators.moving_average)
+    bike = over_plans(lambda p, hh, mm: operators.bicycle_fit(p, hh, mm, dt=dt))
+
+    def ensemble(p_ws):  # (W, N, 3) of one sample index
+        stacks, valid = operators.overlapping_plans(
+            p_ws, origin, t_now, depth=ENSEMBLE_DEPTH, dt=dt
+        )
+        return jax.vmap(operators.temporal_ensemble)(stacks, valid)
+
+    ens = jnp.swapaxes(jax.vmap(ensemble, in_axes=1)(plans), 0, 1)
+    return jnp.stack([spline, sg, ma, bike, ens])
+
+
+def operator_ladder(
+    inputs: StudyInputs, config: StudyConfig = StudyConfig(), weights: Weights = PAPER_WEIGHTS
+) -> StudyResult:
+    """Every baseline operator and ECO on the same plans, same boundary conditions.
+
+    The baselines run in one compiled call (``_apply_operators``), ECO in one ``refine`` call.
+    Temporal ensembling needs consecutive windows: use ``stride == dt``.
+
+    Returns:
+        StudyResult, one row per operator (deficit, COM, dADE, dFDE); arrays (O, W, S).
+    """
+    with _precision(config.dtype):
+        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        w, s = plans.shape[:2]
+        h, m = _broadcast(inputs, (w, s), plans.dtype)
+        dtype = plans.dtype
+        base = _apply_operators(
+            plans,
+            jnp.asarray(inputs.history, dtype),
+            jnp.asarray(inputs.history_mask),
+            jnp.asarray(inputs.origin, dtype),
+            jnp.asarray(inputs.t_now, dtype),
+            dt=config.dt,
+        )
+        eco = refine(plans, h, m, weights=weights, dt=config.dt, solver=config.solver).poses
+        out = jnp.concatenate([plans[None], base, eco[None]])
+        x0 = jnp.broadcast_to(plans, out.shape)
+        hv, mv = _broadcast(inputs, out.shape[:3], dtype)
+        arrays = _np(_scores(x0, out, hv, mv, inputs.future, config))
+    rows = [
+        (name,) + tuple(_mean(arrays[k][i]) for k in ("deficit_after", "com_after", "dade", "dfde"))
+        for i, name in enumerate(OPERATOR_NAMES)
+    ]
+    columns = ("operator", "deficit", "com", "dade_m", "dfde_m")
+    return StudyResult(
+        "operators", columns, rows, arrays, dataclasses.asdict(config), _grid(weights)
+    )
+
+
+def deficit_law(
+    inputs: StudyInputs,
+    config: StudyConfig = StudyConfig(),
+    profiles: tuple = LAW_PROFILES,
+    weights: Weights = PAPER_WEIGHTS,
+) -> StudyResult:
+    """Base deficit vs ECO's improvement across emulated profiles; Spearman rho and p.
+
+    All profiles are emulated in one vmapped call (profiles are pytrees) and refined in one
+    ``refine`` call over (P, W, S).
+
+    Returns:
+        StudyResult, one row per profile (base deficit, after, improvement = base - after,
+        COM before / after); arrays (P, W, S); notes give Spearman rho and p (scipy.stats).
+    """
+    with _precision(config.dtype):
+        stacked = jax.tree.map(
+            lambda *v: jnp.asarray(v, config.dtype), *(emulate.PROFILES[p] for p in profiles)
+        )
+        plans = jax.vmap(lambda prof: _emulate(inputs, config, prof))(stacked)
+        h, m = _broadcast(inputs, plans.shape[:3], plans.dtype)
+        res = refine(plans, h, m, weights=weights, dt=config.dt, solver=config.solver)
+        arrays = _np(_scores(plans, res.poses, h, m, inputs.future, config))
+    base = arrays["deficit_before"].mean(axis=(1, 2))
+    after = arrays["deficit_after"].mean(axis=(1, 2))
+    gain = base - after
+    rho, p = scipy.stats.spearmanr(base, gain)
+    arrays.update(base=base, after=after, improvement=gain, rho=np.asarray(rho), p=np.asarray(p))
+    rows = [
+        (name, float(base[i]), float(after[i]), float(gain[i]))
+        + (_mean(arrays["com_before"][i]), _mean(arrays["com_after"][i]))
+        for i, name in enumerate(profiles)
+    ]
+    columns = ("profile", "base_deficit", "eco_deficit", "improvement", "com_base", "com_eco")
+    note = f"Spearman rho = {rho:.3f}, p = {p:.3g} over {len(profiles)} emulated profiles"
+    return StudyResult(
+        "law", columns, rows, arrays, dataclasses.asdict(config), _grid(weights), (note,)
+    )
+
+
+def format_table(result: StudyResult, digits: int = 3) -> str:
+    """Render a StudyResult's table as aligned text (floats to `digits` decimals)."""
+
+    def cell(v):
+        if isinstance(v, float):
+            return f"{v:.{digits}f}"
+        return str(v)
+
+    body = [[cell(v) for v in row] for row in result.rows]
+    head = list(result.columns)
+    widths = [max(len(r[i]) for r in [head] + body) for i in range(len(head))]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in [head] + body]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines + list(result.notes))
