@@ -57,6 +57,30 @@ def cmd_demo(args) -> int:
     print(f"  objective after      median {np.median(res.objective):.3f}")
     print(f"  wall time            {t1 - t0:.2f} s first call (with compile), {t2 - t1:.3f} s warm")
     print(f"                       {(t2 - t1) / count * 1e6:.0f} us per plan warm")
+    from .metrics import summary
+
+    fut_b = np.broadcast_to(fut[:, None], plans.shape)
+    m = summary(
+        plans, res.plan, hist_b, mask_b, fut_b, args.dt, limits="paper", com_limits="hugsim"
+    )
+    print("  metrics (before -> after ECO):")
+    print(
+        f"  kinematic deficit    {m['deficit_before']:.3f} -> {m['deficit_after']:.3f}  (paper limits)"
+    )
+    print(f"  HUGSIM COM rate      {m['com_before']:.3f} -> {m['com_after']:.3f}  (hugsim limits)")
+    print(
+        f"  ADE / FDE            {m['ade_before']:.3f} / {m['fde_before']:.3f} m -> "
+        f"{m['ade_after']:.3f} / {m['fde_after']:.3f} m"
+    )
+    print(f"  paired dADE / dFDE   {m['dade']:+.3f} m / {m['dfde']:+.3f} m")
+    idx = " ".join(f"{i:>5d}" for i in range(args.n))
+    print(f"  violation rate by waypoint index   {idx}")
+    print(
+        "    before                           " + " ".join(f"{v:5.2f}" for v in m["profile_before"])
+    )
+    print(
+        "    after                            " + " ".join(f"{v:5.2f}" for v in m["profile_after"])
+    )
     return 0
 
 
@@ -71,10 +95,130 @@ def _add_demo(sub) -> None:
     p.set_defaults(func=cmd_demo)
 
 
+def _parse_weights(text: str):
+    from .cost import Weights
+
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"--weights takes w_s,w_c,w_d (3 numbers), got {text!r}")
+    return Weights(*values)
+
+
+def cmd_refine(args) -> int:
+    """Refine a plan dataset IN into the output directory OUT (chunked, resumable)."""
+    _setup_jax(args.dtype)
+    import jax
+    from tqdm import tqdm
+
+    from . import stream
+    from .boundary import Boundary
+
+    options = stream.RefineOptions(
+        weights=args.weights,
+        boundary=Boundary(args.start, args.end),
+        solver=args.solver,
+        dtype=args.dtype,
+        limits=args.limits,
+        chunk_size=args.chunk_size,
+        n=args.n,
+        dt=args.dt,
+    )
+    devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
+    src_rows = _count_rows(args.input)
+    bar = tqdm(total=src_rows, unit="plan", unit_scale=True, smoothing=0.1, disable=args.quiet)
+    resumed = [0]
+
+    def on_part(index, rows, was_done):
+        if was_done:
+            resumed[0] += 1
+            bar.set_postfix(resumed_parts=resumed[0], refresh=False)
+        bar.update(rows)
+
+    try:
+        summary = stream.run(args.input, args.output, options, devices=devices, on_part=on_part)
+    except ValueError as e:
+        bar.close()
+        print(f"eco-jax refine: error: {e}", file=sys.stderr)
+        return 2
+    bar.close()
+    print(f"eco-jax refine: {summary.rows} rows -> {args.output} ({summary.parts} parts)")
+    print(f"  devices              {len(devices)}")
+    print(f"  resumed parts        {summary.parts_resumed}")
+    print(f"  status               {summary.status}")
+    print(f"  bad rows             {summary.bad_rows} {summary.bad_reasons}")
+    print(
+        f"  wall time            {summary.seconds:.1f} s, {summary.refined_per_second:.0f} plans/s"
+    )
+    return 0
+
+
+def _count_rows(path) -> int:
+    from .data import io
+
+    return io.PlanSource(path).num_rows
+
+
+def _add_refine(sub) -> None:
+    p = sub.add_parser("refine", help="refine a recorded plan dataset (chunked, resumable)")
+    p.add_argument("input", help="dataset: .npz, .parquet, or a directory of .parquet files")
+    p.add_argument("output", help="output directory of part-*.parquet files")
+    p.add_argument("--chunk-size", type=int, default=4096, help="rows per chunk and output part")
+    p.add_argument("--weights", type=_parse_weights, default="3,8,0.05", help="w_s,w_c,w_d")
+    p.add_argument("--start", choices=("history", "first_waypoint"), default="history")
+    p.add_argument("--end", choices=("pinned", "free"), default="pinned")
+    p.add_argument("--dt", type=float, default=None, help="s, for inputs with no dt column")
+    p.add_argument("--solver", choices=("lm", "lbfgs"), default="lm", help="refine backend")
+    p.add_argument("--limits", choices=("paper", "hugsim", "navsim"), default="paper")
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    p.add_argument("--n", type=int, default=None, help="expected N for a ragged plan column")
+    p.add_argument("--devices", type=int, default=0, help="local devices to shard over (0: all)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_refine)
+
+
+def cmd_convert(args) -> int:
+    """Convert pose logs into a plan dataset with emulated plans."""
+    from .data import dataset, io
+
+    logs = io.load_sample() if not args.logs else [io.load_log(p) for p in args.logs]
+    ds = dataset.dataset_from_logs(
+        logs, seed=args.seed, num_samples=args.samples, n=args.n, k=args.k, dt=args.dt,
+        stride=args.stride,
+    )  # fmt: skip
+    if args.repeat > 1:
+        ds = dataset.concat([ds] * args.repeat)
+    files = io.write(
+        args.output, ds, rows_per_file=args.rows_per_file, row_group_size=args.row_group_size
+    )
+    print(f"eco-jax convert: {ds.num_rows} rows from {len(logs)} logs -> {len(files)} files")
+    return 0
+
+
+def _add_convert(sub) -> None:
+    p = sub.add_parser("convert", help="pose logs -> plan dataset with emulated plans")
+    p.add_argument("output", help="x.npz, x.parquet, or a directory")
+    p.add_argument("logs", nargs="*", help="log .npz files (default: the bundled sample)")
+    p.add_argument("--samples", type=int, default=4, help="emulated plans per window")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n", type=int, default=6)
+    p.add_argument("--k", type=int, default=2)
+    p.add_argument("--dt", type=float, default=0.5)
+    p.add_argument("--stride", type=float, default=0.5, help="s between windows")
+    p.add_argument("--repeat", type=int, default=1, help="tile the rows (benchmarks)")
+    p.add_argument("--rows-per-file", type=int, default=None)
+    p.add_argument("--row-group-size", type=int, default=None)
+    p.set_defaults(func=cmd_convert)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="eco-jax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_demo(sub)
+    _add_refine(sub)
+    _add_convert(sub)
     return parser
 
 

@@ -1,0 +1,125 @@
+"""HUGSIM client adapter: refine each step's plan with the history the vehicle actually executed.
+
+Notation
+    HUGSIM plan      (N, 2) waypoints (x_h, y_h), x_h to the right, y_h forward, period 0.5 s
+    ego frame        x = y_h forward, y = -x_h left (``frames.from_hugsim`` / ``to_hugsim``)
+    info dict        HUGSIM's per-step info: ``ego_pos`` (3,) in its OpenCV-style world frame
+                     (x right, y down, z forward), ``ego_rot`` (3,) Euler XYZ angles, rad,
+                     ``timestamp`` (s)
+    ground pose      q = (X, Y, yaw) = (z_w, -x_w, -ego_rot[1]), a right-handed 2-D world frame
+                     with yaw CCW (rotation about the down axis y_w, seen from above, is CW)
+    executed log     (t_j, q_j) of every step seen since ``reset``; the ECO history at step t is
+                     ``history_from_log(t_j, q_j, t, K, dt)`` (missing poses masked at the start)
+"""
+
+import numpy as np
+
+from ..boundary import Boundary
+from ..cost import Weights
+from ..data.logs import history_from_log
+from ..frames import from_hugsim, to_hugsim
+from ..refine import refine
+
+HUGSIM_DT = 0.5  # s: HUGSIM's plan period
+
+
+def ground_pose(info: dict) -> np.ndarray:
+    """The (X, Y, yaw) ground pose of HUGSIM's ``ego_pos`` / ``ego_rot`` (module Notation)."""
+    pos = np.asarray(info["ego_pos"], float).reshape(-1)
+    rot = np.asarray(info["ego_rot"], float).reshape(-1)
+    if pos.shape != (3,) or rot.shape != (3,):
+        raise ValueError(
+            f"info['ego_pos'] and info['ego_rot'] must have 3 entries, got {pos.shape}, {rot.shape}"
+        )
+    return np.array([pos[2], -pos[0], -rot[1]])
+
+
+class HugsimAdapter:
+    """Refine HUGSIM plans step by step; the executed history is kept across steps.
+
+    Call ``reset`` at each episode start, then ``refine(plan, info)`` once per step, in time
+    order. Only the poses the history needs are kept (memory is bounded over an episode).
+    """
+
+    def __init__(
+        self,
+        *,
+        k: int = 2,
+        dt: float = HUGSIM_DT,
+        weights: Weights = Weights(),
+        boundary: Boundary = Boundary(),
+        solver: str = "lbfgs",
+        dtype: str = "float64",
+    ):
+        """Configure the adapter.
+
+        Args:
+            k: history poses K.
+            dt: plan and history period, seconds.
+            weights, boundary, solver, dtype: passed to ``refine``.
+        """
+        self.k, self.dt = int(k), float(dt)
+        self.weights, self.boundary, self.solver, self.dtype = weights, boundary, solver, dtype
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the executed history (a new episode)."""
+        self._times: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._step = 0
+
+    def observe(self, info: dict, t: float | None = None) -> float:
+        """Record the executed pose of this step; return its time, seconds.
+
+        Args:
+            info: HUGSIM's info dict of the step.
+            t: the step time; default ``info['timestamp']``, else step count times dt.
+
+        Raises:
+            ValueError: a time not after the previous step's (call ``reset`` between episodes).
+        """
+        if t is None:
+            t = info.get("timestamp", self._step * self.dt)
+        t = float(t)
+        if self._times and not t > self._times[-1]:
+            raise ValueError(
+                f"step time {t} s is not after the previous {self._times[-1]} s; call reset()"
+            )
+        self._times.append(t)
+        self._poses.append(ground_pose(info))
+        self._step += 1
+        horizon = t - self.k * self.dt
+        while len(self._times) > 1 and self._times[1] <= horizon:
+            self._times.pop(0)
+            self._poses.pop(0)
+        return t
+
+    def history(self) -> tuple[np.ndarray, np.ndarray]:
+        """The ECO history at the latest step: (K, 3) ego-frame poses and their (K,) mask."""
+        if not self._times:
+            return np.zeros((self.k, 3)), np.zeros(self.k, bool)
+        times, poses = np.asarray(self._times), np.stack(self._poses)
+        if len(times) == 1:  # a single sample: nothing before now
+            return np.zeros((self.k, 3)), np.zeros(self.k, bool)
+        hist, mask = history_from_log(times, poses, times[-1], K=self.k, dt=self.dt)
+        return np.asarray(hist), np.asarray(mask)
+
+    def refine(self, plan: np.ndarray, info: dict, t: float | None = None) -> np.ndarray:
+        """Record this step's pose, refine its plan, and return it in HUGSIM's format.
+
+        Args:
+            plan: (N, 2) HUGSIM plan (x right, y forward), metres, N >= 3, period dt.
+            info: HUGSIM's info dict of the step (``ego_pos``, ``ego_rot``, ``timestamp``).
+            t: the step time, seconds (default from `info`).
+
+        Returns:
+            (N, 2) refined plan, x right / y forward, endpoint unchanged (end pinned).
+        """
+        self.observe(info, t)
+        hist, mask = self.history()
+        ego = np.asarray(from_hugsim(np.asarray(plan, float)))
+        res = refine(
+            ego[None], hist[None], mask[None], weights=self.weights, boundary=self.boundary,
+            dt=self.dt, solver=self.solver, dtype=self.dtype,
+        )  # fmt: skip
+        return np.asarray(to_hugsim(res.plan[0]))
