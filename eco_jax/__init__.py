@@ -12,6 +12,7 @@ from .cost import deviation as deviation
 from .cost import objective as objective
 from .cost import smoothness as smoothness
 from .cost import turn_penalty as turn_penalty
+from .data import io as io
 from .data.logs import history_from_log as history_from_log
 from .data.logs import windows_from_log as windows_from_log
 from .metrics import LIMITS as LIMITS
@@ -33,6 +34,7 @@ from .trajectory import headings_from_positions as headings_from_positions
 from .trajectory import wrap as wrap
 
 __all__ = [
+    "io",
     "LIMITS",
     "Limits",
     "ade",

@@ -65,7 +65,8 @@ def cmd_demo(args) -> int:
     )
     print("  metrics (before -> after ECO):")
     print(
-        f"  kinematic deficit    {m['deficit_before']:.3f} -> {m['deficit_after']:.3f}  (paper limits)"
+        f"  kinematic deficit    {m['deficit_before']:.3f} -> {m['deficit_after']:.3f}"
+        "  (paper limits)"
     )
     print(f"  HUGSIM COM rate      {m['com_before']:.3f} -> {m['com_after']:.3f}  (hugsim limits)")
     print(
@@ -213,12 +214,224 @@ def _add_convert(sub) -> None:
     p.set_defaults(func=cmd_convert)
 
 
+def cmd_closed_loop(args) -> int:
+    """Log-replay closed loop with and without ECO; optionally the controller-burden replay."""
+    _setup_jax(args.dtype)
+    from . import closed_loop
+    from .control import burden
+    from .data import io
+
+    logs = io.load_logs(args.logs, "nuscenes_*.npz") if args.logs else io.load_sample()
+    names = [p.strip() for p in args.profiles.split(",") if p.strip()]
+    unknown = [p for p in names if p not in closed_loop.PROFILES]
+    if unknown:
+        print(f"eco-jax closed-loop: unknown profile(s) {unknown}", file=sys.stderr)
+        return 2
+    profiles = {p: closed_loop.PROFILES[p] for p in names}
+    config = closed_loop.LoopConfig(max_steps=args.steps)
+    moving = closed_loop.moving_logs(logs)
+    print(
+        f"eco-jax closed-loop: {len(moving)} of {len(logs)} logs (routes >= "
+        f"{closed_loop.MIN_ROUTE:.0f} m), {args.seeds} seeds, profiles {names}"
+    )
+    t0 = time.perf_counter()
+    rows = closed_loop.run_closed_loop_table(
+        logs,
+        seeds=tuple(range(args.seed, args.seed + args.seeds)),
+        profiles=profiles,
+        weights=args.weights,
+        config=config,
+    )
+    print(closed_loop.format_table(rows))
+    print(f"  wall time            {time.perf_counter() - t0:.1f} s (with compile)")
+    if args.burden:
+        rep = closed_loop.burden_replay(logs, seed=args.seed, samples=args.samples)
+        everything = np.ones(rep.speed.shape, bool)
+        for label, keep in (("all windows", everything), ("moving > 1 m/s", rep.speed > 1.0)):
+            s = burden.summarize(
+                burden.Burden(*(a[keep] for a in rep.base)),
+                burden.Burden(*(a[keep] for a in rep.eco)),
+            )
+            print(f"  controller burden, {label}: {s['pairs']} pairs")
+            print(
+                f"    tracker cost       {s['cost_base']:.2f} -> {s['cost_eco']:.2f} "
+                f"({s['cost_change'] * 100:+.1f}%), lower for {s['cost_lower_fraction'] * 100:.0f}%"
+            )
+            print(
+                f"    steer-rate sat.    {s['saturation_base'] * 100:.1f}% -> "
+                f"{s['saturation_eco'] * 100:.1f}%"
+            )
+            print(
+                f"    first-input error  {s['first_error_base']:.3f} -> "
+                f"{s['first_error_eco']:.3f} m (0.25 s);  {s['waypoint_error_base']:.3f} -> "
+                f"{s['waypoint_error_eco']:.3f} m (held 0.5 s vs waypoint 0)"
+            )
+    return 0
+
+
+def _add_closed_loop(sub) -> None:
+    p = sub.add_parser("closed-loop", help="log-replay closed loop, with and without ECO")
+    p.add_argument("--logs", default=None, help="nuscenes_*.npz directory (default: sample)")
+    p.add_argument("--seeds", type=int, default=3, help="emulator seeds (episodes per scene)")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--profiles", default="low,default,high", help="emulator noise profiles")
+    p.add_argument("--steps", type=int, default=80, help="max control steps of 0.25 s")
+    p.add_argument("--weights", type=_parse_weights, default="3,8,0.05", help="w_s,w_c,w_d")
+    p.add_argument("--burden", action="store_true", help="also run the controller-burden replay")
+    p.add_argument("--samples", type=int, default=4, help="emulated plans per window (burden)")
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    p.set_defaults(func=cmd_closed_loop)
+
+
+def cmd_tune(args) -> int:
+    """Fit ECO's weights on the HD-proxy by gradient (optax Adam); compare with a grid."""
+    _setup_jax("float64")
+    from .data import io
+    from .tune import run_tune
+
+    logs = io.load_logs(args.logs, "nuscenes_*.npz") if args.logs else io.load_sample()
+    held_out = args.held_out or [logs[-1].name]
+    _, table = run_tune(
+        logs,
+        held_out=held_out,
+        seed=args.seed,
+        num_samples=args.samples,
+        stride=args.stride,
+        steps=args.steps,
+        learning_rate=args.lr,
+        grid_size=args.grid,
+        dt=args.dt,
+    )
+    print(table)
+    return 0
+
+
+def _add_tune(sub) -> None:
+    p = sub.add_parser("tune", help="fit (w_s, w_c, w_d) on the differentiable HD-proxy")
+    p.add_argument("--logs", default=None, help="nuScenes .npz directory (default: sample)")
+    p.add_argument("--held-out", nargs="*", default=None, help="held-out log names (default: last)")
+    p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--lr", type=float, default=0.1, help="Adam learning rate, log-weight units")
+    p.add_argument("--grid", type=int, default=3, help="grid has GRID^2 cells")
+    p.add_argument("--samples", type=int, default=1, help="emulated plans per window")
+    p.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dt", type=float, default=0.5)
+    p.set_defaults(func=cmd_tune)
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+
+
+def _study_options(p) -> None:
+    p.add_argument("--logs", default=None, help="directory of log .npz files (default: bundled)")
+    p.add_argument("--pattern", default="nuscenes_*.npz", help="log file pattern in --logs")
+    p.add_argument("--profile", default="vavam_like", help="emulate.PROFILES name")
+    p.add_argument("--samples", type=int, default=8, help="emulated plans per window")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-windows", type=int, default=None, help="keep the first windows only")
+    p.add_argument("--n", type=int, default=6, help="plan waypoints N")
+    p.add_argument("--k", type=int, default=2, help="history poses K")
+    p.add_argument("--dt", type=float, default=0.5, help="waypoint period = window stride, s")
+    p.add_argument("--limits", choices=("paper", "hugsim", "navsim"), default="paper")
+    p.add_argument("--solver", choices=("lm", "lbfgs"), default="lm")
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+
+
+def _study_setup(args):
+    _setup_jax(args.dtype)
+    from . import studies
+    from .data import io
+
+    config = studies.StudyConfig(
+        n=args.n,
+        k=args.k,
+        dt=args.dt,
+        stride=args.dt,
+        samples=args.samples,
+        seed=args.seed,
+        profile=args.profile,
+        max_windows=args.max_windows,
+        limits=args.limits,
+        solver=args.solver,
+        dtype=args.dtype,
+    )
+    logs = io.load_logs(args.logs, args.pattern) if args.logs else io.load_sample()
+    return studies, config, studies.study_inputs(logs, config)
+
+
+def _print_study(studies, result, inputs, seconds: float) -> None:
+    w, s = len(inputs.future), result.config["samples"]
+    print(
+        f"eco-jax {result.name}: {w} real-log windows x {s} emulated samples "
+        f"(profile {result.config['profile']}, emulation), {seconds:.1f} s"
+    )
+    print(studies.format_table(result))
+
+
+def cmd_sweep(args) -> int:
+    """ECO over a weights grid (default: the issue's 30 cells) in one batched call."""
+    studies, config, inputs = _study_setup(args)
+    grid = None
+    if args.ws or args.wc or args.wd:
+        p = studies.PAPER_WEIGHTS
+        grid = studies.product_grid(args.ws or [p.w_s], args.wc or [p.w_c], args.wd or [p.w_d])
+    t0 = time.perf_counter()
+    result = studies.weight_sweep(inputs, config, grid)
+    _print_study(studies, result, inputs, time.perf_counter() - t0)
+    return 0
+
+
+def _add_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="weight sweep of ECO on real-log windows (emulated plans)")
+    _study_options(p)
+    p.add_argument("--ws", type=_floats, default=None, help="w_s values (full-factorial grid)")
+    p.add_argument("--wc", type=_floats, default=None, help="w_c values")
+    p.add_argument("--wd", type=_floats, default=None, help="w_d values")
+    p.set_defaults(func=cmd_sweep)
+
+
+STUDIES = ("samples", "boundary", "operators", "law")
+
+
+def cmd_study(args) -> int:
+    """Run one of the paper's studies and print its table."""
+    studies, config, inputs = _study_setup(args)
+    fn = {
+        "samples": studies.multi_sample,
+        "boundary": studies.boundary_ablation,
+        "operators": studies.operator_ladder,
+        "law": studies.deficit_law,
+    }[args.study]
+    t0 = time.perf_counter()
+    result = fn(inputs, config)
+    _print_study(studies, result, inputs, time.perf_counter() - t0)
+    return 0
+
+
+def _add_study(sub) -> None:
+    p = sub.add_parser("study", help="the paper's studies on real-log windows (emulated plans)")
+    p.add_argument("study", choices=STUDIES)
+    _study_options(p)
+    p.set_defaults(func=cmd_study)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="eco-jax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_demo(sub)
     _add_refine(sub)
     _add_convert(sub)
+    _add_sweep(sub)
+    _add_study(sub)
+    _add_closed_loop(sub)
+    _add_tune(sub)
     return parser
 
 

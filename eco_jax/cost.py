@@ -5,7 +5,8 @@ Notation (ECO, Sec. III)
     S(z) = sum_i ||p_{i+2} - 2 p_{i+1} + p_i||^2 + wrap(theta_{i+2} - 2 theta_{i+1} + theta_i)^2
            over every consecutive triple of rows that exist                           (m^2, rad^2)
     c_i  = (p_i - p_{i-1}) x (p_{i+1} - p_i)                     2-D cross product   (m^2)
-    C(z) = sum_i 1_i (|c_i| - c0)^2,  1_i = [|c_i| > c0] [|p_i - p_{i-1}| > l0] [|p_{i+1} - p_i| > l0]
+    C(z) = sum_i 1_i (|c_i| - c0)^2
+    1_i  = [|c_i| > c0] [|p_i - p_{i-1}| > l0] [|p_{i+1} - p_i| > l0]
            over interior rows with both neighbours present; c0 = 0.5 m^2, l0 = 0.1 m    (m^4)
     D(x, x0) = sum_{i=0}^{N-1} ||p_i - p0_i||^2 + wrap(theta_i - theta0_i)^2           (m^2, rad^2)
     J = w_s S + w_c C + w_d D,  defaults w_s = 3, w_c = 8, w_d = 0.05
