@@ -19,10 +19,8 @@ import numpy as np
 from . import cost
 from ._types import ArrayLike
 from .boundary import Boundary, check_boundary, make_problem
-from .solvers import lbfgs
-from .solvers._result import SolverResult
+from .solvers import gauss_newton, lbfgs
 from .trajectory import DEFAULT_DT, as_poses
-
 
 # status codes (res.status)
 CONVERGED = 0  # the solver's stopping test was met
@@ -57,7 +55,11 @@ class RefineResult(NamedTuple):
 def _solve_one(ref, history, history_mask, weights, *, boundary, config):
     problem = make_problem(ref, history, history_mask, boundary)
     j0 = cost.eco_objective(ref, problem, weights)
-    res: SolverResult = lbfgs.solve(ref, problem, weights, config)
+    match config:
+        case gauss_newton.GaussNewtonConfig():
+            res = gauss_newton.solve(ref, problem, weights, config)
+        case lbfgs.LbfgsConfig():
+            res = lbfgs.solve(ref, problem, weights, config)
     j1 = cost.eco_objective(res.x, problem, weights)
     finite = jnp.isfinite(j1) & jnp.all(jnp.isfinite(res.x))
     better = j1 <= j0
@@ -73,8 +75,14 @@ def _solve_one(ref, history, history_mask, weights, *, boundary, config):
 
 @jax.jit(static_argnames=("boundary", "config"))
 def _solve_batch(ref, history, history_mask, weights, boundary, config):
-    fn = jax.vmap(lambda r, h, m, w: _solve_one(r, h, m, w, boundary=boundary, config=config))
-    return fn(ref, history, history_mask, weights)
+    # Batching (measured, bench/RESULTS.md): on a 2-core CPU, vmap of a while-loop solver runs
+    # every plan to the slowest plan's iteration count; lax.map over small vmapped chunks keeps
+    # each plan near its own count and was several times faster for both backends.
+    def one(args):
+        return _solve_one(*args, boundary=boundary, config=config)
+
+    chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
+    return jax.lax.map(one, (ref, history, history_mask, weights), batch_size=chunk)
 
 
 def _is_traced(*xs) -> bool:
@@ -154,7 +162,7 @@ def refine(
     weights: cost.Weights = cost.Weights(),
     boundary: Boundary = Boundary(),
     dt: float = DEFAULT_DT,
-    solver: lbfgs.LbfgsConfig | str = "lbfgs",
+    solver: gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig | str = "lm",
     dtype: str | None = "float64",
 ) -> RefineResult:
     """Refine a batch of plans with ECO.
@@ -169,7 +177,10 @@ def refine(
         boundary: start ("history" | "first_waypoint") and end ("pinned" | "free").
         dt: waypoint period in seconds (validated and kept for the metrics; the objective itself
             is geometric).
-        solver: "lbfgs" or an ``LbfgsConfig``.
+        solver: "lm" (default: Levenberg-Marquardt, ``solvers.gauss_newton``, the fastest backend
+            at the same objective, see bench/RESULTS.md) or "lbfgs" (jaxopt L-BFGS, the paper's
+            solver family), or a ``GaussNewtonConfig`` / ``LbfgsConfig`` for non-default
+            settings. Both differentiate the refined plan implicitly (reverse mode).
         dtype: "float64" (default; enables x64 for this call if the caller has not) or "float32",
             or None to keep the input's floating dtype.
 
@@ -206,12 +217,16 @@ def refine(
     return out
 
 
-def _solver_config(solver) -> lbfgs.LbfgsConfig:
-    if isinstance(solver, lbfgs.LbfgsConfig):
+def _solver_config(solver) -> gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig:
+    if isinstance(solver, gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig):
         return solver
+    if solver in ("lm", "gauss_newton"):
+        return gauss_newton.GaussNewtonConfig()
     if solver == "lbfgs":
         return lbfgs.LbfgsConfig()
-    raise ValueError(f"solver must be 'lbfgs' or an LbfgsConfig, got {solver!r}")
+    raise ValueError(
+        f"solver must be 'lm', 'lbfgs', a GaussNewtonConfig or an LbfgsConfig, got {solver!r}"
+    )
 
 
 def _refine(plans, history, history_mask, weights, boundary, config, dtype) -> RefineResult:

@@ -1,10 +1,12 @@
 """Solver backends for ECO. Each exposes ``solve(x0, problem, weights, config) -> SolverResult``.
 
-Only ``solvers/lbfgs.py`` imports jaxopt, so the L-BFGS backend can be swapped without touching
-the rest of the package.
+``gauss_newton`` (Levenberg-Marquardt on the stacked residuals, the default of ``refine``) and
+``lbfgs`` (jaxopt L-BFGS, the paper's solver family). Only ``solvers/lbfgs.py`` imports jaxopt,
+so the L-BFGS backend can be swapped without touching the rest of the package.
 """
 
 from ._result import SolverResult as SolverResult
+from .gauss_newton import GaussNewtonConfig as GaussNewtonConfig
 from .lbfgs import LbfgsConfig as LbfgsConfig
 
-__all__ = ["LbfgsConfig", "SolverResult"]
+__all__ = ["GaussNewtonConfig", "LbfgsConfig", "SolverResult"]

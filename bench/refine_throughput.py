@@ -1,0 +1,174 @@
+"""Throughput of batched eco.refine against the paper's per-plan scipy L-BFGS-B loop.
+
+Run ``python bench/refine_throughput.py`` (full table) or ``--quick`` (CI smoke, < 1 minute on an
+idle 2-core machine). Plans: (history, future) windows cut from the real logs in
+../shared/data/driving_logs (nuScenes, KITTI, comma2k19; the bundled nuScenes sample if that folder
+is absent), with emulated policy sampling noise (``eco_jax.emulate``), tiled to B.
+
+Columns: compile time (first call minus a warm call), warm wall time per plan (median of repeats),
+plans/s, median / max iterations, scipy L-BFGS-B per-plan time (independent numpy objective with
+an analytic gradient, ``bench/_scipy_reference.py``, one plan at a time, OpenBLAS pinned to one
+thread; timed on the first ``--scipy-plans`` plans and extrapolated per plan), the ratio, and the
+objective agreement on those plans: the fraction with eco objective <= scipy's + rtol |scipy's|
+(rtol 1e-6 in float64, 1e-4 in float32, the float32 tolerance of the solvers).
+"""
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # scipy's fair single-thread setting
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _scipy_reference  # noqa: E402
+
+import eco_jax as eco  # noqa: E402
+from eco_jax import emulate  # noqa: E402
+from eco_jax.data import io  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+LOGS = ROOT.parent / "shared" / "data" / "driving_logs"
+
+
+def load_plans(n: int, b: int, seed: int = 0):
+    """(plans, history, mask) numpy arrays with b plans of n waypoints from real logs."""
+    logs = io.load_logs(LOGS) if LOGS.is_dir() else io.load_sample()
+    hs, ms, fs = [], [], []
+    for log in logs:
+        w = eco.windows_from_log(log.times, log.ego_pose, K=2, N=n, dt=0.5, stride=0.5)
+        hs.append(np.asarray(w.history))
+        ms.append(np.asarray(w.history_mask))
+        fs.append(np.asarray(w.future))
+    h, m, f = np.concatenate(hs), np.concatenate(ms), np.concatenate(fs)
+    samples = -(-b // len(f))
+    plans = np.asarray(emulate.emulate_batch(jax.random.key(seed), f, samples, dt=0.5))
+    plans = plans.transpose(1, 0, 2, 3).reshape(-1, n, 3)  # sample-major: mixes scenes early
+    idx = np.arange(b)
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(plans))[:b] if len(plans) >= b else idx % len(plans)
+    return plans[perm], h[perm % len(f)], m[perm % len(f)]
+
+
+def time_refine(plans, hist, mask, solver, dtype, repeats):
+    t0 = time.perf_counter()
+    res = eco.refine(plans, hist, mask, solver=solver, dtype=dtype)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = eco.refine(plans, hist, mask, solver=solver, dtype=dtype)
+        times.append(time.perf_counter() - t0)
+    warm = float(np.median(times))
+    return res, max(first - warm, 0.0), warm
+
+
+def scipy_reference(plans, hist, mask):
+    out, times = [], []
+    for i in range(len(plans)):
+        t0 = time.perf_counter()
+        out.append(_scipy_reference.solve(plans[i], hist[i], mask[i]))
+        times.append(time.perf_counter() - t0)
+    j = np.array([o[1] for o in out])
+    it = np.array([o[2] for o in out])
+    return j, it, np.array(times)
+
+
+def machine() -> str:
+    model = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    return (
+        f"{os.cpu_count()} cores, {model}, {platform.python_version()}, jax {jax.__version__}, "
+        f"device {jax.devices()[0].platform}, load average {load:.1f} at start"
+    )
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="CI smoke: B in {1, 64}, N = 6, float64")
+    p.add_argument("--solver", default="lm", help="'lm' (default backend) or 'lbfgs'")
+    p.add_argument("--sizes", type=int, nargs="*", default=[1, 64, 1024, 4096, 16384])
+    p.add_argument("--ns", type=int, nargs="*", default=[6, 8])
+    p.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
+    p.add_argument("--scipy-plans", type=int, default=100)
+    args = p.parse_args(argv)
+    if args.quick:
+        args.sizes, args.ns, args.dtypes, args.scipy_plans = [1, 64], [6], ["float64"], 20
+    jax.config.update("jax_enable_x64", True)
+    print(f"# eco_jax refine throughput, solver={args.solver}, {datetime.date.today()}")
+    print(f"# machine: {machine()}")
+    print(
+        "# scipy: L-BFGS-B, numpy objective + analytic gradient, one plan at a time, on the first"
+        f" {args.scipy_plans} plans of each N (per-plan time extrapolated); ratio = scipy / eco"
+    )
+    head = (
+        "| B | N | dtype | compile s | us/plan | plans/s | iters med/max | scipy ms/plan "
+        "| ratio | agree |"
+    )
+    print(head)
+    print("|" + "---|" * 10)
+    for n in args.ns:
+        plans, hist, mask = load_plans(n, max(args.sizes))
+        k = min(args.scipy_plans, len(plans))
+        j_ref, it_ref, t_ref = scipy_reference(plans[:k], hist[:k], mask[:k])
+        scipy_ms = float(np.mean(t_ref)) * 1e3
+        print(
+            f"| scipy | {n} | float64 | - | {scipy_ms * 1e3:.0f} | {1e3 / scipy_ms:.0f} "
+            f"| {np.median(it_ref):.0f}/{it_ref.max()} | {scipy_ms:.2f} | 1 | - |",
+            flush=True,
+        )
+        for dtype in args.dtypes:
+            rtol = 1e-6 if dtype == "float64" else 1e-4
+            for b in args.sizes:
+                if b == 1:  # warm latency: one plan per call, the closed-loop use
+                    res, comp, _ = time_refine(plans[:1], hist[:1], mask[:1], args.solver, dtype, 1)
+                    lat = []
+                    for i in range(min(20, k)):
+                        t0 = time.perf_counter()
+                        eco.refine(plans[i], hist[i], mask[i], solver=args.solver, dtype=dtype)
+                        lat.append(time.perf_counter() - t0)
+                    warm = float(np.median(lat))
+                    ref_one = float(np.median(t_ref[: len(lat)]))
+                    res = eco.refine(plans[:k], hist[:k], mask[:k], solver=args.solver, dtype=dtype)
+                    agree = np.mean(res.objective <= j_ref + rtol * np.abs(j_ref))
+                    print(
+                        f"| 1 (latency) | {n} | {dtype} | {comp:.1f} | {warm * 1e6:.0f} "
+                        f"| {1 / warm:.0f} | {np.median(res.iterations):.0f}/"
+                        f"{res.iterations.max()} | {ref_one * 1e3:.2f} | {ref_one / warm:.1f} "
+                        f"| {agree * 100:.1f}% |",
+                        flush=True,
+                    )
+                    continue
+                repeats = 3 if b <= 4096 else 1
+                res, comp, warm = time_refine(
+                    plans[:b], hist[:b], mask[:b], args.solver, dtype, repeats
+                )
+                per = warm / b
+                kk = min(k, b)
+                obj = res.objective[:kk]
+                agree = np.mean(obj <= j_ref[:kk] + rtol * np.abs(j_ref[:kk]))
+                print(
+                    f"| {b} | {n} | {dtype} | {comp:.1f} | {per * 1e6:.1f} | {1 / per:.0f} "
+                    f"| {np.median(res.iterations):.0f}/{res.iterations.max()} | {scipy_ms:.2f} "
+                    f"| {scipy_ms * 1e-3 / per:.0f} | {agree * 100:.1f}% |",
+                    flush=True,
+                )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,395 @@
+"""Levenberg-Marquardt (damped Gauss-Newton) backend: a dense (3N, 3N) system per plan.
+
+Notation
+    x in R^n, n = 3 N         the plan poses, flattened (pinned rows included; the pin penalty
+                              keeps them at x0 and the Hessian regular there)
+    r(x) in R^R               ``cost.residuals``: stacked sqrt(w) * residuals, f(x) = ||r||^2
+                              = ``cost.solver_objective``
+    J = dr/dx (R, n)          S, D and pin rows are constant (linear residuals, wrap slope 1): their
+                              2 J^T J is formed once per solve; the turn-penalty rows are analytic
+    g = 2 J^T r               the exact gradient of f (reverse mode)
+    H = 2 J^T J               the Gauss-Newton Hessian (exact while the turn penalty is inactive;
+                              ``hessian="exact"`` uses the full Hessian of f instead)
+    step: (H + lam diag(H) + lam eps I) d = -g      Marquardt's scaled damping, Cholesky solve
+    gain ratio rho = (f(x) - f(x + d)) / (-(g.d + d.H.d / 2))
+    accept when rho > ``accept`` (then lam *= max(1/3, 1 - (2 rho - 1)^3), nu = 2),
+    else reject (lam *= nu, nu *= 2): Nielsen's update (Madsen, Nielsen & Tingleff 2004, Sec. 3.2)
+    converged: ||g||_2 <= tol (1 + f)   (tol defaults: 1e-8 float64, 1e-4 float32; f is in the
+               objective's units, so the test is absolute near f = 0 and relative for large f)
+
+ECO is not convex (the turn-penalty gate switches on and off, headings wrap), so every step is
+safeguarded by the gain ratio: the objective never increases. A rejected step keeps (x, g, H) and
+only raises the damping, so each iteration costs one residual-and-Jacobian evaluation at the trial
+point plus one small Cholesky solve. Converged members of a vmapped batch are frozen (their state
+stops changing), so a fixed iteration budget (``loop="scan"``) returns the same answers as the
+early-exit ``loop="while"``.
+
+The heading part of ECO has local minima that differ by the winding of the heading path (nearly
+parked plans, whose chord headings are noise, have many). With ``multistart`` the solve also runs
+from ``relaxed_start`` (the least-winding heading path) and keeps the lower objective: on 843
+real-log N = 6 plans this raised the fraction at or below scipy L-BFGS-B's objective (+1e-6
+relative) from 96.8% to 99.1%, at about twice the cost.
+
+Gradients of the solution with respect to `problem` (``ref``, ``anchor``) and `weights` come from
+the implicit function theorem on grad f(x*) = 0 (``jax.lax.custom_root`` with a dense solve of the
+exact Hessian), in forward and reverse mode; the iterations themselves are never differentiated.
+"""
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .. import cost
+from .._types import Array, Bool, Float, Int
+from ..boundary import Problem, apply_pins
+from ..trajectory import triple_mask, wrap
+from ._result import SolverResult
+
+
+@dataclasses.dataclass(frozen=True)
+class GaussNewtonConfig:
+    """Static Levenberg-Marquardt settings (changing one recompiles).
+
+    Attributes:
+        maxiter: iteration cap (accepted and rejected steps both count).
+        tol: stopping tolerance: converged when the l2 norm of the gradient of
+            ``cost.solver_objective`` is <= tol (1 + f); None picks 1e-8 in float64 and 1e-4
+            in float32 (float32 resolves the gradient to about eps * ||J|| ||r||).
+        damping: initial lam (relative to diag(H), dimensionless).
+        accept: minimum gain ratio rho for a step to be accepted.
+        loop: "while" (stop when converged, or at `maxiter`) or "scan" (exactly `maxiter`
+            iterations; converged members are frozen).
+        hessian: "gauss_newton" (2 J^T J, default: fewer rejected steps) or "exact".
+        multistart: also start from ``relaxed_start`` and keep the lower objective.
+        implicit_diff: differentiate the solution by the implicit function theorem.
+    """
+
+    maxiter: int = 50
+    tol: float | None = None
+    damping: float = 1e-3
+    accept: float = 1e-4
+    loop: str = "while"
+    hessian: str = "gauss_newton"
+    multistart: bool = True
+    implicit_diff: bool = True
+
+
+class GaussNewtonState(NamedTuple):
+    """Iteration state of one plan (same structure and dtypes after ``init`` and ``update``)."""
+
+    value: Float[Array, ""]  # f(x)
+    grad: Float[Array, "n"]  # g = 2 J^T r at x
+    hess: Float[Array, "n n"]  # H = 2 J^T J at x
+    fixed: Float[Array, "n n"]  # the constant part of H (S, D, pins), computed in init
+    damping: Float[Array, ""]  # lam
+    nu: Float[Array, ""]  # Nielsen's rejection multiplier
+    num_steps: Int[Array, ""]  # iterations taken (int32)
+    converged: Bool[Array, ""]  # ||g|| <= tol (1 + f)
+
+
+def default_tol(dtype) -> float:
+    """Gradient-norm tolerance used when ``GaussNewtonConfig.tol`` is None."""
+    return 1e-8 if jnp.finfo(dtype).bits == 64 else 1e-4
+
+
+def _small(grad, value, tol):
+    """The stopping test ||g||_2 <= tol (1 + f): absolute near f = 0, relative for large f."""
+    return jnp.linalg.norm(grad) <= tol * (1.0 + value)
+
+
+def _linearize(x: Float[Array, "n"], shape, problem, weights, hessian: str, fixed):
+    """f, g and H (Gauss-Newton 2 J^T J = `fixed` + turn-penalty part, or exact) at flat x."""
+    if hessian == "exact":
+
+        def fun(v):
+            return cost.solver_objective(v.reshape(shape), problem, weights)
+
+        def vg(v):
+            value, grad = jax.value_and_grad(fun)(v)
+            return grad, (value, grad)
+
+        hess, (value, grad) = jax.jacfwd(vg, has_aux=True)(x)
+        return value, grad, 0.5 * (hess + hess.T)
+    if hessian != "gauss_newton":
+        raise ValueError(
+            f"GaussNewtonConfig.hessian must be 'exact' or 'gauss_newton', got {hessian!r}"
+        )
+
+    value, grad = jax.value_and_grad(cost.solver_objective)(x.reshape(shape), problem, weights)
+    jac_c = _turn_jacobian(x.reshape(shape), problem, weights)
+    return value, grad.ravel(), fixed + 2.0 * (jac_c.T @ jac_c)
+
+
+def _fixed_hessian(x: Float[Array, "N 3"], problem: Problem, weights: cost.Weights):
+    """2 J^T J of every residual but the turn penalty: S, D and the pins are linear in x (their
+    Jacobian has constant entries given the masks; the wrap has slope 1), so this is computed
+    once per solve."""
+    linear = weights._replace(w_c=jnp.zeros_like(jnp.asarray(weights.w_c)))
+    jac = jax.jacfwd(lambda v: cost.residuals(v.reshape(x.shape), problem, linear))(x.ravel())
+    return 2.0 * (jac.T @ jac)
+
+
+def _turn_jacobian(x: Float[Array, "N 3"], problem: Problem, weights: cost.Weights):
+    """Analytic Jacobian (M-2, 3N) of the turn-penalty residuals sqrt(w_c) 1_i (|c_i| - c0).
+
+    With a = p_i - p_{i-1}, b = p_{i+1} - p_i: dc/da = (b_y, -b_x), dc/db = (-a_y, a_x), so row t
+    (interior row i = t + 1 of z) is -s dc/da on p_{i-1}, s (dc/da - dc/db) on p_i and s dc/db on
+    p_{i+1}, s = sqrt(w_c) 1_i sign(c_i); anchored and pinned rows are not variables.
+    """
+    xp = apply_pins(x, problem)
+    z = jnp.concatenate([problem.anchor, xp], axis=0)
+    valid = jnp.concatenate([problem.anchor_valid, jnp.ones(x.shape[:1], bool)])
+    tri = triple_mask(valid)
+    m, n_anchor = z.shape[0], problem.anchor.shape[0]
+    a = z[1:-1, :2] - z[:-2, :2]
+    b = z[2:, :2] - z[1:-1, :2]
+    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    gate = cost.turn_penalty_residual(z, tri) > 0
+    s = jnp.where(gate, jnp.sign(cross), jnp.zeros_like(cross)) * jnp.sqrt(weights.w_c)
+    da = s[:, None] * jnp.stack([b[:, 1], -b[:, 0]], axis=1)
+    db = s[:, None] * jnp.stack([-a[:, 1], a[:, 0]], axis=1)
+    shifts = [jnp.eye(m - 2, m, k, dtype=x.dtype) for k in range(3)]
+    g = (
+        -shifts[0][:, :, None] * da[:, None, :]
+        + shifts[1][:, :, None] * (da - db)[:, None, :]
+        + shifts[2][:, :, None] * db[:, None, :]
+    )
+    g = jnp.where(problem.pinned[None, :, None], 0.0, g[:, n_anchor:, :])
+    g = jnp.concatenate([g, jnp.zeros_like(g[:, :, :1])], axis=2)
+    return g.reshape(m - 2, -1)
+
+
+def init(
+    x0: Float[Array, "N 3"], problem: Problem, weights: cost.Weights, config: GaussNewtonConfig
+) -> GaussNewtonState:
+    """Linearize at the initial plan.
+
+    Args:
+        x0: (N, 3) initial plan poses.
+        problem: the ECO problem.
+        weights: ECO weights.
+        config: static settings.
+
+    Returns:
+        The state at `x0`.
+    """
+    tol = default_tol(x0.dtype) if config.tol is None else config.tol
+    fixed = _fixed_hessian(x0, problem, weights)
+    value, grad, hess = _linearize(x0.ravel(), x0.shape, problem, weights, config.hessian, fixed)
+    return GaussNewtonState(
+        value=value,
+        grad=grad,
+        hess=hess,
+        fixed=fixed,
+        damping=jnp.asarray(config.damping, x0.dtype),
+        nu=jnp.asarray(2.0, x0.dtype),
+        num_steps=jnp.asarray(0, jnp.int32),
+        converged=_small(grad, value, tol),
+    )
+
+
+def update(
+    x: Float[Array, "N 3"],
+    state: GaussNewtonState,
+    problem: Problem,
+    weights: cost.Weights,
+    config: GaussNewtonConfig,
+) -> tuple[Float[Array, "N 3"], GaussNewtonState]:
+    """One safeguarded Levenberg-Marquardt iteration; a converged state is returned unchanged.
+
+    Args:
+        x: (N, 3) current plan poses.
+        state: the state at `x`.
+        problem: the ECO problem.
+        weights: ECO weights.
+        config: static settings.
+
+    Returns:
+        (x, state) after the iteration.
+    """
+    tol = default_tol(x.dtype) if config.tol is None else config.tol
+    eps = jnp.finfo(x.dtype).eps
+    diag = jnp.diagonal(state.hess)
+    scale = diag + jnp.max(diag) * eps + eps
+    a = state.hess + jnp.diag(state.damping * scale)
+    chol = jnp.linalg.cholesky(a)
+    d = jax.scipy.linalg.cho_solve((chol, True), -state.grad)
+    xt = x.ravel() + d
+    value_t, grad_t, hess_t = _linearize(xt, x.shape, problem, weights, config.hessian, state.fixed)
+    pred = -(state.grad @ d + 0.5 * d @ (state.hess @ d))
+    actual = state.value - value_t
+    ok = jnp.isfinite(value_t) & jnp.all(jnp.isfinite(d)) & (pred > 0)
+    rho = jnp.where(ok, actual / jnp.where(ok, pred, 1.0), -1.0)
+    accept = ok & (rho > config.accept) & ~state.converged
+    shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+    damping = jnp.where(accept, state.damping * shrink, state.damping * state.nu)
+    damping = jnp.clip(damping, eps, 1.0 / eps)
+    nu = jnp.where(accept, 2.0, 2.0 * state.nu)
+    frozen = state.converged
+
+    def pick(new, old):
+        return jnp.where(accept, new, old)
+
+    new = GaussNewtonState(
+        value=pick(value_t, state.value),
+        grad=pick(grad_t, state.grad),
+        hess=pick(hess_t, state.hess),
+        fixed=state.fixed,
+        damping=jnp.where(frozen, state.damping, damping),
+        nu=jnp.where(frozen, state.nu, nu),
+        num_steps=state.num_steps + jnp.where(frozen, 0, 1).astype(jnp.int32),
+        converged=state.converged,
+    )
+    new = new._replace(converged=_small(new.grad, new.value, tol))
+    x_new = jnp.where(accept, xt, x.ravel()).reshape(x.shape)
+    return x_new, new
+
+
+def relaxed_start(
+    x0: Float[Array, "N 3"], problem: Problem, weights: cost.Weights
+) -> Float[Array, "N 3"]:
+    """Replace the headings of `x0` by the minimiser of the heading terms without wrap.
+
+    The headings enter ECO only through S and D, decoupled from the positions, and the wrap makes
+    that part non-convex: its local minima differ by the winding of the heading path (nearly
+    parked plans, whose chord headings are noise, have many). The rows of z are unwrapped in
+    order (u_i = u_{i-1} + wrap(theta_i - theta_{i-1}), over the rows that exist), and
+
+        min_u  w_s sum_t tri_t (u_{t+2} - 2 u_{t+1} + u_t)^2 + w_d sum_i (u_i - u0_i)^2
+
+    over the free plan rows (anchored and pinned rows held) is one linear solve. Its answer is a
+    second start for Levenberg-Marquardt, in the basin of the least-winding heading path.
+
+    Args:
+        x0: (N, 3) plan poses; positions are returned unchanged.
+        problem: the ECO problem (anchors, masks, pins).
+        weights: ECO weights (w_s and w_d are used).
+
+    Returns:
+        (N, 3) poses with the relaxed headings (pinned rows keep theirs modulo 2 pi).
+    """
+    n_anchor = problem.anchor.shape[0]
+    valid = jnp.concatenate([problem.anchor_valid, jnp.ones(x0.shape[:1], bool)])
+    theta = jnp.concatenate([problem.anchor[:, 2], x0[:, 2]])
+
+    def unwrap(prev, row):
+        t, v = row
+        u = jnp.where(v, prev + wrap(t - prev), prev)
+        return u, u
+
+    _, u = lax.scan(unwrap, theta[jnp.argmax(valid)], (theta, valid))
+    u_anchor, u0 = u[:n_anchor], u[n_anchor:]
+    tri = triple_mask(valid)
+
+    def quadratic(up):
+        held = jnp.where(problem.pinned, u0, up)
+        z = jnp.concatenate([u_anchor, held])
+        d2 = jnp.where(tri, z[2:] - 2.0 * z[1:-1] + z[:-2], jnp.zeros_like(z[2:]))
+        pin = jnp.where(problem.pinned, up - u0, jnp.zeros_like(up))
+        return (
+            weights.w_s * jnp.sum(d2**2) + weights.w_d * jnp.sum((held - u0) ** 2) + jnp.sum(pin**2)
+        )
+
+    hess = jax.hessian(quadratic)(u0)
+    grad = jax.grad(quadratic)(u0)
+    up = u0 - jnp.linalg.solve(hess, grad)
+    ok = jnp.all(jnp.isfinite(up))
+    return x0.at[:, 2].set(jnp.where(ok, up, x0[:, 2]))
+
+
+def _run(x0, problem, weights, config):
+    state = init(x0, problem, weights, config)
+    if config.loop == "scan":
+
+        def body(carry, _):
+            return update(*carry, problem, weights, config), None
+
+        (x, state), _ = lax.scan(body, (x0, state), None, length=config.maxiter)
+    elif config.loop == "while":
+
+        def cond(carry):
+            _, s = carry
+            return ~s.converged & (s.num_steps < config.maxiter)
+
+        def body(carry):
+            return update(*carry, problem, weights, config)
+
+        x, state = lax.while_loop(cond, body, (x0, state))
+    else:
+        raise ValueError(f"GaussNewtonConfig.loop must be 'while' or 'scan', got {config.loop!r}")
+    return x, state
+
+
+def _run_starts(x0, problem, weights, config):
+    """Run from x0 and the relaxed-heading start; keep the lower final objective.
+
+    ``num_steps`` is the larger of the two runs' counts (they run side by side).
+    """
+    if not config.multistart:
+        return _run(x0, problem, weights, config)
+    starts = jnp.stack([x0, relaxed_start(x0, problem, weights)])
+    xs, states = jax.vmap(lambda s: _run(s, problem, weights, config))(starts)
+    values = jnp.where(jnp.isfinite(states.value), states.value, jnp.inf)
+    # ties within sqrt(eps) (relative) go to a converged start
+    tie = jnp.sqrt(jnp.finfo(x0.dtype).eps) * (1.0 + jnp.abs(values))
+    best = jnp.argmin(values + jnp.where(states.converged, 0.0, tie))
+    state = jax.tree.map(lambda a: a[best], states)
+    return xs[best], state._replace(num_steps=jnp.max(states.num_steps))
+
+
+def solve(
+    x0: Float[Array, "N 3"], problem: Problem, weights: cost.Weights, config: GaussNewtonConfig
+) -> SolverResult:
+    """Minimise ``cost.solver_objective`` over one plan with Levenberg-Marquardt.
+
+    Args:
+        x0: (N, 3) initial plan poses (the policy's plan).
+        problem: the ECO problem.
+        weights: ECO weights.
+        config: static settings.
+
+    Returns:
+        SolverResult with pins applied to `x`; differentiable (implicitly) with respect to
+        `problem` and `weights` when ``config.implicit_diff``.
+    """
+
+    def run(guess):
+        x, state = _run_starts(guess, problem, weights, config)
+        # float aux only: custom_root gives aux zero tangents, which ints and bools cannot carry
+        aux = jnp.stack(
+            [
+                state.value,
+                jnp.linalg.norm(state.grad),
+                state.num_steps.astype(x.dtype),
+                state.converged.astype(x.dtype),
+            ]
+        )
+        return x, aux
+
+    if not config.implicit_diff:
+        x, aux = run(x0)
+    else:
+
+        def optimality(x):
+            return jax.grad(cost.solver_objective)(x, problem, weights)
+
+        def tangent_solve(g, y):
+            h = jax.jacfwd(g)(y)  # g is linear: its Jacobian is the exact Hessian
+            flat = jnp.linalg.solve(h.reshape(y.size, y.size), y.ravel())
+            return flat.reshape(y.shape)
+
+        x, aux = lax.custom_root(
+            optimality, lax.stop_gradient(x0), lambda _, g: run(g), tangent_solve, has_aux=True
+        )
+        aux = lax.stop_gradient(aux)
+    x = apply_pins(x, problem)
+    return SolverResult(
+        x=x,
+        value=aux[0],
+        grad_norm=aux[1],
+        num_steps=aux[2].astype(jnp.int32),
+        converged=aux[3] > 0.5,
+    )

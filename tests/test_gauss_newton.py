@@ -1,0 +1,123 @@
+"""Tests of the Levenberg-Marquardt backend (eco_jax.solvers.gauss_newton) and refine(solver="lm").
+
+References: scipy.optimize.minimize L-BFGS-B on the same objective (value and gradient of
+``cost.solver_objective`` over the free rows, the pinned endpoint held), central finite
+differences for the implicit gradients, and hand-checked invariants (pins, state structure).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+
+import eco_jax as eco
+from eco_jax import cost
+from eco_jax.boundary import Boundary, make_problem
+from eco_jax.solvers import GaussNewtonConfig, gauss_newton
+
+from . import helpers
+
+
+def _problem(i=0, n=6):
+    plans, hist, mask, _ = helpers.real_plans(n=n, limit=8, seed=1)
+    return make_problem(
+        jnp.asarray(plans[i]), jnp.asarray(hist[i]), jnp.asarray(mask[i]), Boundary()
+    )
+
+
+def _scipy_objective(problem, weights):
+    """Minimise J over the free rows with scipy L-BFGS-B; return the final J."""
+    ref = np.asarray(problem.ref)
+    n = ref.shape[0]
+    vg = jax.jit(jax.value_and_grad(cost.eco_objective))
+
+    def fun(v):
+        x = jnp.asarray(np.concatenate([v.reshape(n - 1, 3), ref[-1:]]))
+        j, g = vg(x, problem, weights)
+        return float(j), np.asarray(g[:-1]).ravel()
+
+    res = scipy.optimize.minimize(fun, ref[:-1].ravel(), jac=True, method="L-BFGS-B")
+    return res.fun
+
+
+def test_state_structure_is_stable():
+    problem = _problem()
+    w = cost.Weights()
+    cfg = GaussNewtonConfig()
+    s0 = gauss_newton.init(problem.ref, problem, w, cfg)
+    x1, s1 = gauss_newton.update(problem.ref, s0, problem, w, cfg)
+    assert jax.tree.structure(s0) == jax.tree.structure(s1)
+    for a, b in zip(jax.tree.leaves(s0), jax.tree.leaves(s1), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    assert x1.shape == problem.ref.shape
+    # the safeguard: the objective never increases
+    assert s1.value <= s0.value
+
+
+def test_scan_and_while_agree(x64):
+    problem = _problem(3)
+    w = cost.Weights()
+    a = gauss_newton.solve(problem.ref, problem, w, GaussNewtonConfig(loop="while"))
+    b = gauss_newton.solve(problem.ref, problem, w, GaussNewtonConfig(loop="scan"))
+    assert bool(a.converged) and bool(b.converged)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-9)
+    assert int(a.num_steps) == int(b.num_steps)  # converged members are frozen
+
+
+def test_pinned_endpoint_bit_exact(dtype):
+    plans, hist, mask, _ = helpers.real_plans(n=6, limit=16, seed=2)
+    res = eco.refine(plans, hist, mask, solver="lm", dtype=dtype)
+    np.testing.assert_array_equal(res.poses[:, -1], plans[:, -1].astype(dtype))
+    assert res.poses.dtype == np.dtype(dtype)
+    assert np.all(res.objective <= res.initial_objective)
+
+
+def test_float32_path():
+    plans, hist, mask, _ = helpers.real_plans(n=6, limit=32, seed=3)
+    r32 = eco.refine(plans, hist, mask, solver="lm", dtype="float32")
+    r64 = eco.refine(plans, hist, mask, solver="lm", dtype="float64")
+    assert r32.objective.dtype == np.float32
+    assert np.all(np.isfinite(r32.poses))
+    # float32 tolerance (GaussNewtonConfig.tol = 1e-4): same objective to ~1e-4 relative
+    rel = (r32.objective - r64.objective) / np.maximum(r64.objective, 1.0)
+    assert np.mean(rel <= 1e-4) >= 0.9
+    # the iteration cap is hit by the same slow (linearly convergent, turn penalty active) plans
+    # in both precisions; float32 stalls a few more at its noise floor
+    assert np.mean(r32.converged) >= np.mean(r64.converged) - 0.1
+
+
+def test_implicit_gradient_matches_finite_differences(x64):
+    plans, hist, mask, _ = helpers.real_plans(n=6, limit=3, seed=4)
+    c = jnp.asarray(np.random.default_rng(0).standard_normal(plans.shape))
+    hist, mask = jnp.asarray(hist), jnp.asarray(mask)
+
+    def f(w_s, p):
+        r = eco.refine(p, hist, mask, weights=eco.Weights(w_s, 8.0, 0.05), solver="lm")
+        return jnp.sum(r.poses * c)
+
+    w_s, p = jnp.asarray(3.0), jnp.asarray(plans)
+    g_w, g_p = jax.grad(f, argnums=(0, 1))(w_s, p)
+    eps = 1e-6
+    fd_w = (f(w_s + eps, p) - f(w_s - eps, p)) / (2 * eps)
+    e = np.zeros(plans.shape)
+    e[1, 2, 0] = 1.0
+    fd_p = (f(w_s, p + eps * e) - f(w_s, p - eps * e)) / (2 * eps)
+    np.testing.assert_allclose(g_w, fd_w, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(g_p[1, 2, 0], fd_p, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_objective_matches_scipy_on_real_logs(x64):
+    plans, hist, mask, _ = helpers.real_plans(n=6, stride=0.5, limit=200, seed=0)
+    res = eco.refine(plans, hist, mask, solver="lm")
+    w = cost.Weights()
+    ok = []
+    for i in range(len(plans)):
+        problem = make_problem(
+            jnp.asarray(plans[i]), jnp.asarray(hist[i]), jnp.asarray(mask[i]), Boundary()
+        )
+        j_ref = _scipy_objective(problem, w)
+        ok.append(res.objective[i] <= j_ref + 1e-6 * abs(j_ref))
+    assert len(ok) >= 190
+    assert np.mean(ok) >= 0.99, f"agreement {np.mean(ok):.3f}"
