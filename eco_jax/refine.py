@@ -73,18 +73,6 @@ def _solve_one(ref, history, history_mask, weights, *, boundary, config):
     return x, jnp.where(keep, j1, j0), j0, res.num_steps, keep & res.converged, status
 
 
-@jax.jit(static_argnames=("boundary", "config"))
-def _solve_batch(ref, history, history_mask, weights, boundary, config):
-    # Batching (measured, bench/RESULTS.md): on a 2-core CPU, vmap of a while-loop solver runs
-    # every plan to the slowest plan's iteration count; lax.map over small vmapped chunks keeps
-    # each plan near its own count and was several times faster for both backends.
-    def one(args):
-        return _solve_one(*args, boundary=boundary, config=config)
-
-    chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
-    return jax.lax.map(one, (ref, history, history_mask, weights), batch_size=chunk)
-
-
 def _is_traced(*xs) -> bool:
     return any(isinstance(x, jax.core.Tracer) for x in xs)
 
@@ -213,7 +201,7 @@ def refine(
     with ctx:
         out = _refine(plans, history, history_mask, weights, boundary, config, dtype)
     if as_numpy:
-        out = RefineResult(*(np.asarray(a) for a in out))
+        out = RefineResult(*jax.device_get(tuple(out)))
     return out
 
 
@@ -230,20 +218,38 @@ def _solver_config(solver) -> gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig
 
 
 def _refine(plans, history, history_mask, weights, boundary, config, dtype) -> RefineResult:
-    plans = jnp.asarray(plans, dtype)
+    # host-side conversion for concrete inputs: the jit call then transfers everything at once
+    xp = np if isinstance(plans, np.ndarray) else jnp
+    plans = xp.asarray(plans, dtype)
+    history = xp.zeros((0, 3), dtype) if history is None else xp.asarray(history, dtype)
+    if history_mask is None:
+        history_mask = xp.ones(history.shape[-2:-1], bool)
+    w = cost.Weights(*(xp.asarray(v, dtype) for v in weights))
+    return _solve_batch(plans, history, xp.asarray(history_mask, bool), w, boundary, config)
+
+
+@jax.jit(static_argnames=("boundary", "config"))
+def _solve_batch(plans, history, history_mask, weights, boundary, config) -> RefineResult:
+    """Flatten the batch, solve every plan, restore the batch shape: one compiled call.
+
+    Batching (measured, bench/RESULTS.md): on a 2-core CPU, vmap of a while-loop solver runs
+    every plan to the slowest plan's iteration count; lax.map over small vmapped chunks keeps
+    each plan near its own count and was several times faster for both backends. Everything
+    here, pre- and post-processing included, is inside the jit so a B = 1 call pays one dispatch.
+    """
     batch, n, d = plans.shape[:-2], plans.shape[-2], plans.shape[-1]
     b = int(np.prod(batch, dtype=int))
-    ref = as_poses(plans).reshape(b, n, 3)
-    if history is None:
-        history = jnp.zeros((0, 3), dtype)
-    history = jnp.asarray(history, dtype)
     k = history.shape[-2]
-    history = jnp.broadcast_to(history, batch + (k, 3)).reshape(b, k, 3)
-    if history_mask is None:
-        history_mask = jnp.ones((k,), bool)
-    history_mask = jnp.broadcast_to(jnp.asarray(history_mask, bool), batch + (k,)).reshape(b, k)
-    w = cost.Weights(*(jnp.broadcast_to(jnp.asarray(v, dtype), batch).reshape(b) for v in weights))
-    x, j1, j0, steps, conv, status = _solve_batch(ref, history, history_mask, w, boundary, config)
+    ref = as_poses(plans).reshape(b, n, 3)
+    hist = jnp.broadcast_to(history, batch + (k, 3)).reshape(b, k, 3)
+    mask = jnp.broadcast_to(history_mask, batch + (k,)).reshape(b, k)
+    w = cost.Weights(*(jnp.broadcast_to(v, batch).reshape(b) for v in weights))
+
+    def one(args):
+        return _solve_one(*args, boundary=boundary, config=config)
+
+    chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
+    x, j1, j0, steps, conv, status = jax.lax.map(one, (ref, hist, mask, w), batch_size=chunk)
     poses = x.reshape(batch + (n, 3))
     # pinned rows are the input's rows bit for bit (apply_pins selects them)
     plan = poses if d == 3 else poses[..., :2]
