@@ -1,4 +1,4 @@
-"""The ``eco-jax`` command line: ``demo`` (and the commands other modules add below).
+"""The ``eco-jax`` command line: demo, refine, convert, sweep, study, closed-loop, tune, figures.
 
 Only this module prints or shows progress. It sets ``jax_enable_x64`` for float64 runs.
 """
@@ -422,6 +422,32 @@ def _add_study(sub) -> None:
     p.set_defaults(func=cmd_study)
 
 
+def cmd_figures(args) -> int:
+    """Write the notebooks' figures (PNG), computed on the bundled sample, to OUTDIR."""
+    _setup_jax("float64")
+    try:
+        from .figures import make_figures
+    except ImportError as e:
+        print(
+            f"eco-jax figures needs matplotlib: pip install 'eco-jax[notebooks]' ({e})",
+            file=sys.stderr,
+        )
+        return 2
+    t0 = time.perf_counter()
+    paths = make_figures(args.outdir, quick=args.quick)
+    for p in paths:
+        print(p)
+    print(f"{len(paths)} figures in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
+
+
+def _add_figures(sub) -> None:
+    p = sub.add_parser("figures", help="write the notebooks' figures as PNG files")
+    p.add_argument("outdir", help="directory for the PNG files (created if missing)")
+    p.add_argument("--quick", action="store_true", help="smaller batches (a smoke test)")
+    p.set_defaults(func=cmd_figures)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="eco-jax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -432,6 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_study(sub)
     _add_closed_loop(sub)
     _add_tune(sub)
+    _add_figures(sub)
     return parser
 
 
