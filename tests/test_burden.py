@@ -111,3 +111,25 @@ def test_eco_lowers_tracking_cost_on_real_windows(x64):
     assert s["pairs"] >= 10
     assert s["cost_eco"] < s["cost_base"]
     assert s["cost_lower_fraction"] > 0.5
+
+
+@pytest.mark.slow
+def test_burden_replay_pairs_on_a_real_log(x64):
+    """The replay pairs every window x sample; ECO plans are easier to track on moving windows."""
+    import eco_jax as eco
+    from eco_jax import closed_loop
+
+    log = helpers.real_logs()[0]
+    rep = closed_loop.burden_replay([log], seed=0, samples=2, stride=2.0)
+    windows = eco.windows_from_log(log.times, log.ego_pose, K=2, N=6, dt=0.5, stride=2.0)
+    pairs = 2 * len(windows.t_now)
+    assert rep.speed.shape == (pairs,)
+    for b in (rep.base, rep.eco):
+        for field in b:
+            assert field.shape == (pairs,) and np.all(np.isfinite(field))
+        assert np.all((b.saturation >= 0) & (b.saturation <= 1))
+    moving = rep.speed > 1.0
+    assert moving.sum() >= 4
+    # the paper's claim, on real windows: ECO lowers the tracker's objective for most pairs
+    assert np.mean(rep.eco.cost[moving] < rep.base.cost[moving]) > 0.6
+    assert np.mean(rep.eco.cost[moving]) < np.mean(rep.base.cost[moving])
