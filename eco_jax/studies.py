@@ -33,6 +33,7 @@ import scipy.stats
 
 from . import emulate, metrics, operators
 from .boundary import ENDS, STARTS, Boundary, make_problem
+from .control import burden
 from .cost import Weights, eco_objective
 from .data.logs import windows_from_log
 from .refine import refine
@@ -407,6 +408,30 @@ def _apply_operators(plans, history, mask, origin, t_now, *, dt):
     return jnp.stack([spline, sg, ma, bike, ens])
 
 
+def _window_speed(inputs: StudyInputs, dt: float, dtype) -> jax.Array:
+    """(W,) m/s: the logged speed at each window's current pose, from the last history pose
+    (|h_-1| / dt), or from the first recorded waypoint when that pose is missing."""
+    hist = jnp.asarray(inputs.history, dtype)
+    back = jnp.linalg.norm(hist[:, -1, :2], axis=-1) if hist.shape[1] else None
+    ahead = jnp.linalg.norm(jnp.asarray(inputs.future, dtype)[:, 0, :2], axis=-1)
+    if back is None:
+        return ahead / dt
+    return jnp.where(jnp.asarray(inputs.history_mask)[:, -1], back, ahead) / dt
+
+
+@functools.partial(jax.jit, static_argnames="dt")
+def _tracker_cost(plans: jax.Array, speed: jax.Array, dt: float) -> jax.Array:
+    """HUGSIM's iLQR objective of tracking each plan (O, W, S, N, 3) from (speed, steering 0)."""
+    o = plans.shape[0]
+
+    def one(p, v):
+        return burden.controller_burden(p, v, jnp.zeros_like(v), dt=dt).cost
+
+    flat = plans.reshape((-1,) + plans.shape[-2:])
+    v = jnp.broadcast_to(speed, (o,) + speed.shape).reshape(-1)
+    return jax.lax.map(lambda a: one(*a), (flat, v), batch_size=64).reshape(plans.shape[:3])
+
+
 def operator_ladder(
     inputs: StudyInputs, config: StudyConfig = StudyConfig(), weights: Weights = PAPER_WEIGHTS
 ) -> StudyResult:
@@ -416,7 +441,8 @@ def operator_ladder(
     Temporal ensembling needs consecutive windows: use ``stride == dt``.
 
     Returns:
-        StudyResult, one row per operator (deficit, COM, dADE, dFDE); arrays (O, W, S).
+        StudyResult, one row per operator (deficit, COM, dADE, dFDE, and the tracker cost: HUGSIM's
+        iLQR objective of following the plan from the logged speed, steering 0); arrays (O, W, S).
     """
     with _precision(config.dtype):
         plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
@@ -436,11 +462,13 @@ def operator_ladder(
         x0 = jnp.broadcast_to(plans, out.shape)
         hv, mv = _broadcast(inputs, out.shape[:3], dtype)
         arrays = _np(_scores(x0, out, hv, mv, inputs.future, config))
+        speed = jnp.broadcast_to(_window_speed(inputs, config.dt, dtype)[:, None], (w, s))
+        arrays["tracker_cost"] = np.asarray(_tracker_cost(out, speed, config.dt))
+    keys = ("deficit_after", "com_after", "dade", "dfde", "tracker_cost")
     rows = [
-        (name,) + tuple(_mean(arrays[k][i]) for k in ("deficit_after", "com_after", "dade", "dfde"))
-        for i, name in enumerate(OPERATOR_NAMES)
+        (name,) + tuple(_mean(arrays[k][i]) for k in keys) for i, name in enumerate(OPERATOR_NAMES)
     ]
-    columns = ("operator", "deficit", "com", "dade_m", "dfde_m")
+    columns = ("operator", "deficit", "com", "dade_m", "dfde_m", "tracker_cost")
     return StudyResult(
         "operators", columns, rows, arrays, dataclasses.asdict(config), _grid(weights)
     )

@@ -100,6 +100,10 @@ def test_operator_ladder(inputs):
     deficit = res.arrays["deficit_after"].mean(axis=(1, 2))
     assert deficit[-1] < deficit[0]  # ECO below the raw plans
     np.testing.assert_allclose(deficit[0], res.arrays["deficit_before"].mean())
+    cost = res.arrays["tracker_cost"]
+    assert cost.shape == deficit.shape + (W, S) and np.all(np.isfinite(cost)) and np.all(cost >= 0)
+    # ECO's plans are cheaper for the tracker to follow than the raw plans (the paper's claim)
+    assert cost[-1].mean() < cost[0].mean()
 
 
 def test_deficit_law_eco_below_every_base_deficit(inputs):
