@@ -92,16 +92,17 @@ def _gates(poses, hist, mask):
 
 
 def _rtol(solver):
-    """1e-4 for L-BFGS. The LM backend's solutions carry about 1e-9 m of solver noise even with
-    the exact Hessian (its gain-ratio test stalls near 1e-11 gradients), which central differences
-    amplify to about 2e-4 of a column: measured, and checked at 5e-4 (see the issue note)."""
+    """1e-4 for L-BFGS; 5e-4 for the LM backend, whose weight Jacobians were measured up to about
+    1.1e-4 of a column off (known gap, see ``_known_lm_gap`` and the issue 7 note)."""
     return RTOL if isinstance(solver, eco.LbfgsConfig) else 5 * RTOL
 
 
 def _known_lm_gap(solver, request):
     """Known gap (issue 7 note): with the LM backend, plan / history Jacobian columns of 2 of the
-    8 plans differ from central differences by up to 6e-3 relative (the two-start selection and
-    solver noise); L-BFGS meets 1e-4. Runs and reports XPASS once fixed."""
+    8 plans differ from central differences by up to 6e-3 relative, while L-BFGS meets 1e-4. It is
+    not solver noise (LM reaches |g| = 3e-14 at the same optimum, min Hessian eigenvalue 0.89) and
+    not the two-start selection (same error with ``multistart=False``): the LM implicit-diff path
+    is the suspect. Runs, and reports XPASS once fixed."""
     if not isinstance(solver, eco.LbfgsConfig):
         request.applymarker(pytest.mark.xfail(reason="LM plan/history FD gap", strict=False))
 
