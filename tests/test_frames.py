@@ -3,7 +3,7 @@ import numpy as np
 from eco_jax import frames
 
 
-def test_to_ego_hand_computed():
+def test_to_ego_hand_computed(x64):
     origin = np.array([10.0, 5.0, np.pi / 2])
     world = np.array([[10.0, 7.0, np.pi / 2], [9.0, 5.0, np.pi]])
     ego = np.asarray(frames.to_ego(world, origin))
@@ -11,7 +11,7 @@ def test_to_ego_hand_computed():
     np.testing.assert_allclose(ego, [[2.0, 0.0, 0.0], [0.0, 1.0, np.pi / 2]], atol=1e-12)
 
 
-def test_round_trip():
+def test_round_trip(x64):
     rng = np.random.default_rng(0)
     for _ in range(5):
         origin = rng.uniform(-50, 50, 3)

@@ -28,7 +28,7 @@ def test_endpoint_bit_exact_and_shapes(real):
     assert np.abs(res.plan[:, :-1] - plans[:, :-1]).max() > 0.01
 
 
-def test_position_only_plans(real):
+def test_position_only_plans(x64, real):
     plans, h, m, _ = real
     res = eco.refine(plans[:8, :, :2], h[:8], m[:8])
     assert res.plan.shape == (8, 6, 2) and res.poses.shape == (8, 6, 3)

@@ -6,7 +6,7 @@ import pytest
 from eco_jax import trajectory
 
 
-def test_wrap_range_and_identity():
+def test_wrap_range_and_identity(x64):
     a = np.linspace(-20, 20, 1001)
     w = np.asarray(trajectory.wrap(a))
     assert np.all(w >= -np.pi) and np.all(w < np.pi)
