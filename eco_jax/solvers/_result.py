@@ -1,6 +1,8 @@
-"""The result type every solver backend returns (failure is data, never an exception)."""
+"""What every solver backend shares: the result type (failure is data) and the default tolerance."""
 
 from typing import NamedTuple
+
+import jax.numpy as jnp
 
 from .._types import Array, Bool, Float, Int
 
@@ -21,3 +23,9 @@ class SolverResult(NamedTuple):
     grad_norm: Float[Array, ""]
     num_steps: Int[Array, ""]
     converged: Bool[Array, ""]
+
+
+def default_tol(dtype) -> float:
+    """Gradient-norm tolerance used when a config's ``tol`` is None: 1e-8 in float64, 1e-4 in
+    float32 (float32 cannot resolve smaller gradients of this objective)."""
+    return 1e-8 if jnp.finfo(dtype).bits == 64 else 1e-4

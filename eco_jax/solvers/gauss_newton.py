@@ -46,7 +46,7 @@ from .. import cost
 from .._types import Array, Bool, Float, Int
 from ..boundary import Problem, apply_pins
 from ..trajectory import triple_mask, wrap
-from ._result import SolverResult
+from ._result import SolverResult, default_tol
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,11 +88,6 @@ class GaussNewtonState(NamedTuple):
     nu: Float[Array, ""]  # Nielsen's rejection multiplier
     num_steps: Int[Array, ""]  # iterations taken (int32)
     converged: Bool[Array, ""]  # ||g|| <= tol (1 + f)
-
-
-def default_tol(dtype) -> float:
-    """Gradient-norm tolerance used when ``GaussNewtonConfig.tol`` is None."""
-    return 1e-8 if jnp.finfo(dtype).bits == 64 else 1e-4
 
 
 def _small(grad, value, tol):

@@ -9,12 +9,10 @@ with respect to both.
 import dataclasses
 import warnings
 
-import jax.numpy as jnp
-
 from .. import cost
 from .._types import Array, Float
 from ..boundary import Problem, apply_pins
-from ._result import SolverResult
+from ._result import SolverResult, default_tol
 
 with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message="JAXopt is no longer maintained")
@@ -41,11 +39,6 @@ class LbfgsConfig:
     linesearch: str = "zoom"
     maxls: int = 30
     implicit_diff: bool = True
-
-
-def default_tol(dtype) -> float:
-    """Gradient-norm tolerance used when ``LbfgsConfig.tol`` is None."""
-    return 1e-8 if jnp.finfo(dtype).bits == 64 else 1e-4
 
 
 def solve(
