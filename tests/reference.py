@@ -92,32 +92,6 @@ def objective(*args, **kw):
     return objective_and_grad(*args, **kw)[0]
 
 
-def scipy_refine(
-    x0,
-    history=None,
-    history_mask=None,
-    w=(3.0, 8.0, 0.05),
-    start="history",
-    end="pinned",
-    **options,
-):
-    """The paper's method: scipy L-BFGS-B from x0, analytic gradient. Returns (x, J, nit)."""
-    x0 = np.asarray(x0, float)
-
-    def f(v):
-        val, g = objective_and_grad(v.reshape(x0.shape), x0, history, history_mask, w, start, end)
-        return val, g.ravel()
-
-    res = scipy.optimize.minimize(f, x0.ravel(), jac=True, method="L-BFGS-B", options=options)
-    x = res.x.reshape(x0.shape)
-    n = len(x0)
-    if end == "pinned":
-        x[n - 1] = x0[n - 1]
-    if start == "first_waypoint":
-        x[0] = x0[0]
-    return x, res.fun, res.nit
-
-
 class FastObjective:
     """Vectorised numpy J and dJ/dx for one problem (same definitions, used to drive scipy).
 
