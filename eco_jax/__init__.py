@@ -26,8 +26,13 @@ from .metrics import hugsim_comfort as hugsim_comfort
 from .metrics import kinematics as kinematics
 from .metrics import violations as violations
 from .metrics import waypoint_collisions as waypoint_collisions
+from .refine import CONVERGED as CONVERGED
+from .refine import MAX_STEPS as MAX_STEPS
+from .refine import NONFINITE as NONFINITE
+from .refine import WORSE as WORSE
 from .refine import RefineResult as RefineResult
 from .refine import refine as refine
+from .solvers import GaussNewtonConfig as GaussNewtonConfig
 from .solvers import LbfgsConfig as LbfgsConfig
 from .trajectory import DEFAULT_DT as DEFAULT_DT
 from .trajectory import headings_from_positions as headings_from_positions
@@ -48,6 +53,11 @@ __all__ = [
     "waypoint_collisions",
     "metrics",
     "DEFAULT_DT",
+    "CONVERGED",
+    "MAX_STEPS",
+    "NONFINITE",
+    "WORSE",
+    "GaussNewtonConfig",
     "Boundary",
     "LbfgsConfig",
     "Problem",

@@ -121,3 +121,45 @@ def test_objective_matches_scipy_on_real_logs(x64):
         ok.append(res.objective[i] <= j_ref + 1e-6 * abs(j_ref))
     assert len(ok) >= 190
     assert np.mean(ok) >= 0.99, f"agreement {np.mean(ok):.3f}"
+
+
+def test_exact_hessian_is_the_autodiff_hessian(x64):
+    """``hessian="exact"``: fixed part + 2 J_c^T J_c + the analytic turn-penalty curvature equals
+    jax.hessian of the solver objective, on real-log plans stretched so that turn gates open."""
+    plans, hist, mask, _ = helpers.real_plans(n=6, limit=32, seed=5)
+    w = cost.Weights()
+    opened = 0
+    for i in range(len(plans)):
+        problem = make_problem(
+            jnp.asarray(plans[i]), jnp.asarray(hist[i]), jnp.asarray(mask[i]), Boundary()
+        )
+        x = problem.ref.at[:, 1].multiply(2.5)  # more lateral motion: larger cross products
+        fixed = gauss_newton._fixed_hessian(x, problem, w)
+        _, f, _, h = gauss_newton._linearize(x.ravel(), x.shape, problem, w, "exact", fixed)
+        ref = jax.hessian(lambda v: cost.solver_objective(v.reshape(x.shape), problem, w))
+        h_ref = ref(x.ravel())
+        np.testing.assert_allclose(h, h_ref, atol=1e-10 * float(jnp.abs(h_ref).max()))
+        np.testing.assert_allclose(f, cost.solver_objective(x, problem, w), rtol=1e-13)
+        _, _, _, h_gn = gauss_newton._linearize(
+            x.ravel(), x.shape, problem, w, "gauss_newton", fixed
+        )
+        opened += int(np.abs(h - h_gn).max() > 1e-6)  # the curvature term is present
+    assert opened >= 5, "too few plans with an open turn gate to test the curvature term"
+
+
+def test_stops_at_working_precision(x64):
+    """A tolerance below float64 round-off is not met by the gradient test, so the solver must
+    stop by its precision test (predicted decrease below the round-off of f) as converged, in
+    a handful of iterations, instead of running to the cap. Without that test these plans ran
+    all 500 iterations with ||g|| ~ 1e-9."""
+    plans, hist, mask, _ = helpers.real_plans(limit=8, seed=0)
+    cfg = GaussNewtonConfig(tol=1e-15, maxiter=500)
+    res = eco.refine(plans, hist, mask, solver=cfg)
+    assert np.all(res.status == eco.CONVERGED), res.status
+    assert res.iterations.max() <= 30, res.iterations
+    for i in range(len(plans)):
+        problem = make_problem(
+            jnp.asarray(plans[i]), jnp.asarray(hist[i]), jnp.asarray(mask[i]), Boundary()
+        )
+        g = jax.grad(cost.solver_objective)(jnp.asarray(res.poses[i]), problem, cost.Weights())
+        assert float(jnp.linalg.norm(g)) <= 1e-7 * (1.0 + res.objective[i])

@@ -5,7 +5,9 @@ the optimality condition grad_x f(x*, theta) = 0. Both backends differentiate th
 (jaxopt ``implicit_diff`` for L-BFGS, ``lax.custom_root`` for LM); the iterations are never
 differentiated. References here:
 - central finite differences of the *solved* plan (float64, solver tolerance 1e-11 so that solve
-  noise, ~1e-10 / h, stays far below the 1e-4 tolerance), compared column by column, skipping the
+  noise, ~1e-10 / h, stays far below the 1e-4 tolerance; every solve behind a difference must
+  report convergence, or the difference measures the stopping point, not the derivative),
+  compared column by column, skipping the
   (plan, column) pairs whose turn-penalty active set differs between theta - h, theta, theta + h
   (the gate is recomputed here in numpy, independently of ``cost``);
 - exact identities: scale invariance of the argmin in the weights (Euler's relation
@@ -41,7 +43,9 @@ def _backends():
         from eco_jax.refine import _solver_config
         from eco_jax.solvers import gauss_newton
 
-        cfg = gauss_newton.GaussNewtonConfig(tol=1e-12, maxiter=500, hessian="exact")
+        # tol 1e-10 (1 + f). Before the LM precision test existed, a tighter 1e-12 stalled at
+        # the cap on perturbed plans 1e-8 m off the optimum, which read as a 6e-3 "gradient gap"
+        cfg = gauss_newton.GaussNewtonConfig(tol=1e-10, maxiter=500)
         _solver_config(cfg)  # raises until refine routes the LM backend
         out.append(pytest.param(cfg, id="lm"))
     except (ImportError, ValueError, TypeError):
@@ -62,9 +66,19 @@ def data():
 
 
 @jax.jit(static_argnames="solver")
-def _poses(log_w, plans, hist, mask, solver):
+def _solve(log_w, plans, hist, mask, solver):
     w = eco.Weights(*jnp.exp(log_w))
-    return eco.refine(plans, hist, mask, weights=w, solver=solver).poses
+    res = eco.refine(plans, hist, mask, weights=w, solver=solver)
+    return res.poses, res.converged
+
+
+def _poses(log_w, plans, hist, mask, solver):
+    """Refined poses; asserts every plan converged when called on concrete arrays (the FD
+    evaluations), since a stalled solve makes a difference quotient meaningless."""
+    poses, converged = _solve(log_w, plans, hist, mask, solver)
+    if not isinstance(converged, jax.core.Tracer):
+        assert np.all(converged), f"solve did not converge for plans {np.argwhere(~converged)}"
+    return poses
 
 
 @pytest.fixture(scope="module", params=BACKENDS)
@@ -89,22 +103,6 @@ def _gates(poses, hist, mask):
     exists = ok[:, :-2] & ok[:, 1:-1] & ok[:, 2:]
     long = (np.hypot(*np.moveaxis(a, -1, 0)) > L0) & (np.hypot(*np.moveaxis(c, -1, 0)) > L0)
     return exists & long & (np.abs(cross) > C0)
-
-
-def _rtol(solver):
-    """1e-4 for L-BFGS; 5e-4 for the LM backend, whose weight Jacobians were measured up to about
-    1.1e-4 of a column off (known gap, see ``_known_lm_gap`` and the issue 7 note)."""
-    return RTOL if isinstance(solver, eco.LbfgsConfig) else 5 * RTOL
-
-
-def _known_lm_gap(solver, request):
-    """Known gap (issue 7 note): with the LM backend, plan / history Jacobian columns of 2 of the
-    8 plans differ from central differences by up to 6e-3 relative, while L-BFGS meets 1e-4. It is
-    not solver noise (LM reaches |g| = 3e-14 at the same optimum, min Hessian eigenvalue 0.89) and
-    not the two-start selection (same error with ``multistart=False``): the LM implicit-diff path
-    is the suspect. Runs, and reports XPASS once fixed."""
-    if not isinstance(solver, eco.LbfgsConfig):
-        request.applymarker(pytest.mark.xfail(reason="LM plan/history FD gap", strict=False))
 
 
 def _check_columns(jac_cols, fd_cols, same_gate, rtol=RTOL):
@@ -166,7 +164,7 @@ def test_weight_gradient_matches_fd(x64, case):
         cols.append(_central(fp, fm, H_REL).reshape(b, -1))
         same.append(np.all((_gates(fp, hist, mask) == g0) & (_gates(fm, hist, mask) == g0), -1))
     fd, same = np.stack(cols, axis=1), np.stack(same, axis=1)
-    assert _check_columns(jac_cols, fd, same, _rtol(solver)) >= 0.9 * same.size
+    assert _check_columns(jac_cols, fd, same, RTOL) >= 0.9 * same.size
     # w_c matters only where a turn gate is active at the optimum: exactly zero elsewhere
     active = g0.any(axis=-1)
     assert active.any() and not active.all()
@@ -174,20 +172,18 @@ def test_weight_gradient_matches_fd(x64, case):
 
 
 @pytest.mark.slow
-def test_plan_gradient_matches_fd(x64, case, request):
-    _known_lm_gap(case[0], request)
+def test_plan_gradient_matches_fd(x64, case):
     solver, (plans, hist, mask), (_, d_p, _) = case
     b, n = plans.shape[:2]
     diag = _diag_blocks(d_p, b)  # (B, N, 3, N, 3)
     jac_cols = np.moveaxis(diag.reshape(b, n * 3, n * 3), -1, 1)
     f = lambda p: _poses(jnp.asarray(W0), p, hist, mask, solver)  # noqa: E731
     fd, same = _fd_columns(f, plans, lambda q: _gates(q, hist, mask), H_REL)
-    assert _check_columns(jac_cols, fd, same, _rtol(solver)) >= 0.9 * same.size
+    assert _check_columns(jac_cols, fd, same, RTOL) >= 0.9 * same.size
 
 
 @pytest.mark.slow
-def test_history_gradient_matches_fd(x64, case, request):
-    _known_lm_gap(case[0], request)
+def test_history_gradient_matches_fd(x64, case):
     solver, (plans, hist, mask), (_, _, d_h) = case
     b, n, k = plans.shape[0], plans.shape[1], hist.shape[1]
     diag = _diag_blocks(d_h, b)  # (B, N, 3, K, 3)
@@ -195,7 +191,7 @@ def test_history_gradient_matches_fd(x64, case, request):
     f = lambda h: _poses(jnp.asarray(W0), plans, h, mask, solver)  # noqa: E731
     fd, same = _fd_columns(f, hist, lambda q: _gates(q, hist, mask), H_REL)
     present = np.repeat(np.asarray(mask), 3, axis=1)  # FD of a missing row is 0 as well
-    assert _check_columns(jac_cols, fd, same & present, _rtol(solver)) >= 0.8 * same.size
+    assert _check_columns(jac_cols, fd, same & present, RTOL) >= 0.8 * same.size
     # a missing history pose never influences the plan: exactly zero gradient
     missing = np.argwhere(~np.asarray(mask))
     assert len(missing)
@@ -252,4 +248,4 @@ def test_position_plan_endpoint_and_fd(x64, data):
         np.testing.assert_array_equal(diag[i, -1, :2, :-1], 0.0)
     jac_cols = np.moveaxis(diag.reshape(b, n * 3, n * 2), -1, 1)
     fd, same = _fd_columns(f, plans, lambda q: _gates(q, hist, mask), H_REL)
-    assert _check_columns(jac_cols, fd, same, _rtol(solver)) >= 0.9 * same.size
+    assert _check_columns(jac_cols, fd, same, RTOL) >= 0.9 * same.size
