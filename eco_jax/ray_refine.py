@@ -53,20 +53,41 @@ def refine_with_ray(
     """
     import ray
 
+    if not ray.is_initialized():
+        ray.init()
     ctx = ray.data.DataContext.get_current()
-    ctx.execution_options.preserve_order = True
+    preserve_order = ctx.execution_options.preserve_order
     src = io.PlanSource(source)
     n = options.n
     if n is None:
         first = src.read_rows(0, min(options.chunk_size, src.num_rows))
         n = stream.plan_length(io.table_to_dataset(first, default_dt=options.dt))
-    data = ray.data.read_parquet(str(source))
-    data = data.map_batches(
-        RefineBatch,
-        fn_constructor_kwargs={"options": options, "n": n, "x64": options.dtype == "float64"},
-        batch_size=options.chunk_size,
-        batch_format="pyarrow",
-        concurrency=num_workers,
-    )
-    data.write_parquet(str(out_dir))
+    ctx.execution_options.preserve_order = True  # captured by the Dataset below
+    try:
+        data = ray.data.read_parquet(str(source))
+        data = data.map_batches(
+            RefineBatch,
+            fn_constructor_kwargs={"options": options, "n": n, "x64": options.dtype == "float64"},
+            batch_size=options.chunk_size,
+            batch_format="pyarrow",
+            compute=ray.data.ActorPoolStrategy(size=num_workers),
+            num_cpus=_worker_cpus(num_workers, ray.cluster_resources().get("CPU", 0.0)),
+        )
+        data.write_parquet(str(out_dir))
+    finally:
+        ctx.execution_options.preserve_order = preserve_order
     return Path(out_dir)
+
+
+def _worker_cpus(num_workers: int, cluster_cpus: float) -> float:
+    """Logical CPUs per refine actor: at most 1, and the pool leaves one CPU of the cluster free.
+
+    Ray Data starts the actor pool before any task, and its ``ListFiles``, read and write tasks
+    each need 1 logical CPU (``ListFiles`` takes no ``num_cpus``). A pool holding every CPU
+    (e.g. 2 one-CPU actors under ``ray.init(num_cpus=2)``) leaves them unschedulable and the
+    dataset waits forever (ray-project/ray#44687). Logical CPUs are scheduling slots only: an
+    actor granted 0.5 still runs XLA on every core it can get.
+    """
+    if num_workers < 1:
+        raise ValueError(f"num_workers must be >= 1, got {num_workers}")
+    return min(1.0, max(cluster_cpus - 1.0, 0.0) / num_workers)

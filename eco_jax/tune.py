@@ -223,7 +223,7 @@ def fit_weights(
     steps: int = 30,
     *,
     init: Weights = PAPER_WEIGHTS,
-    solver="lbfgs",
+    solver="lm",
 ) -> FitResult:
     """Maximise the mean proxy of the refined plans over (log w_s, log w_c, log w_d).
 
@@ -236,7 +236,7 @@ def fit_weights(
         optimizer: an optax transformation (default ``optax.adam(0.1)``) applied to -grad.
         steps: optimizer steps (each costs one value-and-gradient evaluation).
         init: starting weights (default the paper's).
-        solver: refine's solver ("lbfgs", an ``LbfgsConfig``, ...).
+        solver: refine's solver ("lm", the default, "lbfgs", or a solver config).
 
     Returns:
         FitResult; `weights` is the best iterate seen (see the module note on gate switches).
@@ -292,7 +292,7 @@ def weight_grid(size: int = 3, span: float = 4.0, center: Weights = PAPER_WEIGHT
 
 
 def grid_search(
-    dataset: ProxyDataset, proxy: ProxyFn, grid: np.ndarray, *, solver="lbfgs"
+    dataset: ProxyDataset, proxy: ProxyFn, grid: np.ndarray, *, solver="lm"
 ) -> GridResult:
     """Evaluate the training mean proxy at every grid cell (one compile, G evaluations)."""
     arrays = _arrays(dataset)
@@ -326,7 +326,7 @@ def evaluate(
     weights: Weights,
     *,
     dt: float = DEFAULT_DT,
-    solver="lbfgs",
+    solver="lm",
     **score_kwargs,
 ) -> Evaluation:
     """Refine `dataset` with `weights` and report the proxy, hard score, COM and deficit."""

@@ -69,3 +69,17 @@ def test_run_tune_end_to_end(x64):
         assert 0 <= ev.deficit <= 1 and np.isfinite(ev.proxy) and ev.deficit <= ev.deficit_raw
     with pytest.raises(ValueError, match="empty split"):
         tune.run_tune(logs, held_out=list(LOGS), steps=0)
+
+
+@pytest.mark.slow
+def test_cli_tune_runs_on_the_bundled_sample(capsys):
+    """``eco-jax tune`` (the issue's entry point) on the bundled sample, small settings."""
+    from eco_jax import cli
+
+    assert cli.main(["tune", "--steps", "1", "--grid", "2", "--stride", "4"]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split()[0]: line.split() for line in out.splitlines() if line[:1].isalpha()}
+    assert {"paper", "grid", "gradient"} <= set(rows)
+    evals = {name: int(rows[name][-1]) for name in ("paper", "grid", "gradient")}
+    assert evals == {"paper": 1, "grid": 4, "gradient": 2}
+    assert "held-out" in out
