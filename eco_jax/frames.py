@@ -8,6 +8,7 @@ Notation
     HUGSIM plans: (x_h, y_h) with x_h to the right and y_h forward, so x_ego = y_h, y_ego = -x_h
 """
 
+import jax
 import jax.numpy as jnp
 
 from ._types import Array, Float
@@ -25,6 +26,7 @@ def _lift(origin: Array, ndim: int) -> Array:
     return jnp.reshape(origin, (1,) * (ndim - 1) + (3,))
 
 
+@jax.jit
 def to_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Array, "*b 3"]:
     """Express world poses in the ego frame of `origin` (heading wrapped to [-pi, pi)).
 
@@ -41,6 +43,7 @@ def to_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Arra
     return jnp.concatenate([p, wrap(poses[..., 2:] - o[..., 2:])], axis=-1)
 
 
+@jax.jit
 def from_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Array, "*b 3"]:
     """Inverse of ``to_ego``: ego-frame poses of `origin` back to the world frame."""
     poses = jnp.asarray(poses)
@@ -49,12 +52,14 @@ def from_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Ar
     return jnp.concatenate([p, wrap(poses[..., 2:] + o[..., 2:])], axis=-1)
 
 
+@jax.jit
 def from_hugsim(plan: Float[Array, "*b n 2"]) -> Float[Array, "*b n 2"]:
     """HUGSIM plan (x right, y forward) to the ECO ego frame (x forward, y left)."""
     plan = jnp.asarray(plan)
     return jnp.stack([plan[..., 1], -plan[..., 0]], axis=-1)
 
 
+@jax.jit
 def to_hugsim(plan: Float[Array, "*b n 2"]) -> Float[Array, "*b n 2"]:
     """Inverse of ``from_hugsim``: ECO ego frame to HUGSIM's x-right / y-forward."""
     plan = jnp.asarray(plan)

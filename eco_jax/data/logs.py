@@ -39,6 +39,7 @@ class Windows(NamedTuple):
     origin: Float[Array, "W 3"]
 
 
+@jax.jit  # one dispatch instead of ~20 (the simulator adapters call it per step)
 def interpolate_poses(
     times: Float[Array, "T"], poses: Float[Array, "T 3"], t: Float[Array, "Q"]
 ) -> tuple[Float[Array, "Q 3"], Bool[Array, "Q"]]:
@@ -92,6 +93,11 @@ def history_from_log(
     """
     _check_k("K", K)
     _check_log(times, poses, dt)
+    return _history(times, poses, t_now, K, float(dt))
+
+
+@jax.jit(static_argnames=("K", "dt"))
+def _history(times, poses, t_now, K, dt):
     t_hist = t_now - dt * jnp.arange(K, 0, -1)
     now, _ = interpolate_poses(times, poses, jnp.reshape(t_now, (1,)))
     hist, inside = interpolate_poses(times, poses, t_hist)
