@@ -175,3 +175,29 @@ def test_alpasim_consistent_plan_is_a_fixed_point():
     np.testing.assert_allclose(out.positions, plan.positions[keep], atol=1e-7)
     with pytest.raises(ValueError, match="outside the egomotion"):
         _adapter(w=0.0).refine(plan, now + 10_000_000)
+
+
+def test_pad_log_leaves_the_history_unchanged_and_bounds_compiles(x64):
+    """Padding the egomotion buffer changes no history value (real nuScenes log) and keeps the
+    jitted history code to a few buffer shapes over a long episode."""
+    from eco_jax.adapters._pad import pad_log
+    from eco_jax.data import logs
+
+    from . import helpers
+
+    log = helpers.real_logs()[0]
+    for t_len in (1, 2, 5, 8, 9, 20):
+        times, poses = log.times[:t_len], log.ego_pose[:t_len]
+        pt, pp = pad_log(times, poses)
+        assert len(pt) >= 8 and len(pt) & (len(pt) - 1) == 0 and np.all(np.diff(pt) > 0)
+        for t_now in np.linspace(times[0], times[-1], 4):
+            a = eco.history_from_log(times, poses, t_now, K=2, dt=0.5)
+            b = eco.history_from_log(pt, pp, t_now, K=2, dt=0.5)
+            np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
+            np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-12)
+    before = logs._history._cache_size()
+    ad = AlpasimAdapter()
+    for j in range(200):  # 20 s of 10 Hz egomotion: buffer lengths 1 .. its bound
+        ad.submit_egomotion(10**15 + j * 100_000, [j * 0.5, 0.0, 1.5], quaternion_from_yaw(0.0))
+        ad._ego_at(10**15 + j * 100_000)
+    assert logs._history._cache_size() - before <= 4

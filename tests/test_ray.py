@@ -26,15 +26,11 @@ def test_ray_output_identical_to_cli(tmp_path):
         include_dashboard=False,
         runtime_env={"env_vars": {"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache")}},
     )
-    ctx = ray.data.DataContext.get_current()
-    min_block = ctx.target_min_block_size
-    ctx.target_min_block_size = 1  # one read block per input file: several blocks to order
     try:
         ray_refine.refine_with_ray(tmp_path / "in", tmp_path / "ray", options, num_workers=2)
     finally:
-        ctx.target_min_block_size = min_block
         ray.shutdown()
-    assert len(list((tmp_path / "ray").glob("*.parquet"))) > 1  # order kept across blocks
+    assert len(list((tmp_path / "ray").glob("*.parquet"))) > 1  # the order spans several files
     cli = pq.read_table(tmp_path / "cli")
     got = pq.read_table(tmp_path / "ray")
     assert got.num_rows == cli.num_rows == ds.num_rows

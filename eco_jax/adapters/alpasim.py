@@ -28,6 +28,7 @@ from ..data.logs import history_from_log, interpolate_poses
 from ..frames import from_ego, to_ego
 from ..refine import refine
 from ..trajectory import wrap
+from ._pad import pad_log
 
 US = 1e-6  # s per microsecond
 
@@ -81,7 +82,7 @@ class AlpasimAdapter:
         dt: float = 0.5,
         weights: Weights = Weights(),
         boundary: Boundary = Boundary(),
-        solver: str = "lbfgs",
+        solver: str = "lm",
         dtype: str = "float64",
         keep_s: float = 5.0,
     ):
@@ -122,6 +123,7 @@ class AlpasimAdapter:
             )
         if len(times) == 1:
             return poses[0], np.zeros((self.k, 3)), np.zeros(self.k, bool)
+        times, poses = pad_log(times, poses)  # a few buffer shapes, compiled once each
         origin = np.asarray(interpolate_poses(times, poses, np.zeros(1))[0][0])
         hist, mask = history_from_log(times, poses, 0.0, K=self.k, dt=self.dt)
         return origin, np.asarray(hist), np.asarray(mask)

@@ -19,6 +19,7 @@ from ..cost import Weights
 from ..data.logs import history_from_log
 from ..frames import from_hugsim, to_hugsim
 from ..refine import refine
+from ._pad import pad_log
 
 HUGSIM_DT = 0.5  # s: HUGSIM's plan period
 
@@ -48,7 +49,7 @@ class HugsimAdapter:
         dt: float = HUGSIM_DT,
         weights: Weights = Weights(),
         boundary: Boundary = Boundary(),
-        solver: str = "lbfgs",
+        solver: str = "lm",
         dtype: str = "float64",
     ):
         """Configure the adapter.
@@ -101,7 +102,9 @@ class HugsimAdapter:
         times, poses = np.asarray(self._times), np.stack(self._poses)
         if len(times) == 1:  # a single sample: nothing before now
             return np.zeros((self.k, 3)), np.zeros(self.k, bool)
-        hist, mask = history_from_log(times, poses, times[-1], K=self.k, dt=self.dt)
+        now = times[-1]
+        times, poses = pad_log(times, poses)  # a few buffer shapes, compiled once each
+        hist, mask = history_from_log(times, poses, now, K=self.k, dt=self.dt)
         return np.asarray(hist), np.asarray(mask)
 
     def refine(self, plan: np.ndarray, info: dict, t: float | None = None) -> np.ndarray:
