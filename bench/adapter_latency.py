@@ -55,7 +55,7 @@ def _world(times, poses, t):
 
 
 def _info(pose, t):
-    """HUGSIM's info dict for a ground pose (X, Y, yaw): ego_pos (-Y, 0, X), ego_rot (0, -yaw, 0)."""
+    """HUGSIM info for a ground pose (X, Y, yaw): ego_pos (-Y, 0, X), ego_rot (0, -yaw, 0)."""
     return {"ego_pos": [-pose[1], 0.0, pose[0]], "ego_rot": [0.0, -pose[2], 0.0], "timestamp": t}
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from . import cost
 from ._types import ArrayLike
 from .boundary import Boundary, check_boundary, make_problem
-from .solvers import gauss_newton, lbfgs
+from .solvers import gauss_newton, lbfgs, lm_queue
 from .trajectory import DEFAULT_DT, as_poses
 
 # status codes (res.status)
@@ -53,14 +53,15 @@ class RefineResult(NamedTuple):
     status: ArrayLike
 
 
-def _solve_one(ref, history, history_mask, weights, *, boundary, config):
-    problem = make_problem(ref, history, history_mask, boundary)
+# below this many plans the per-plan LM solve (both starts side by side, lax.map over chunks of 8)
+# was as fast or faster (measured us/plan, per-plan / queue: B = 4: 360 / 450, 16: 298 / 421,
+# 64: 287 / 299, 256: 290 / 176, 4096: 288 / 131)
+QUEUE_MIN_BATCH = 128
+
+
+def _finish(ref, problem, weights, res):
+    """Keep the solve only when finite and not worse than the input; status codes."""
     j0 = cost.eco_objective(ref, problem, weights)
-    match config:
-        case gauss_newton.GaussNewtonConfig():
-            res = gauss_newton.solve(ref, problem, weights, config)
-        case lbfgs.LbfgsConfig():
-            res = lbfgs.solve(ref, problem, weights, config)
     j1 = cost.eco_objective(res.x, problem, weights)
     finite = jnp.isfinite(j1) & jnp.all(jnp.isfinite(res.x))
     better = j1 <= j0
@@ -72,6 +73,23 @@ def _solve_one(ref, history, history_mask, weights, *, boundary, config):
         jnp.where(~better, WORSE, jnp.where(res.converged, CONVERGED, MAX_STEPS)),
     )
     return x, jnp.where(keep, j1, j0), j0, res.num_steps, keep & res.converged, status
+
+
+def _solve_one(ref, history, history_mask, weights, *, boundary, config):
+    problem = make_problem(ref, history, history_mask, boundary)
+    match config:
+        case gauss_newton.GaussNewtonConfig():
+            res = gauss_newton.solve(ref, problem, weights, config)
+        case lbfgs.LbfgsConfig():
+            res = lbfgs.solve(ref, problem, weights, config)
+    return _finish(ref, problem, weights, res)
+
+
+def _solve_queue(ref, hist, mask, w, *, boundary, config):
+    """LM over the whole batch as a work queue (``solvers.lm_queue``)."""
+    problems = jax.vmap(make_problem, in_axes=(0, 0, 0, None))(ref, hist, mask, boundary)
+    res = lm_queue.solve_batch(ref, problems, w, config)
+    return jax.vmap(_finish)(ref, problems, w, res)
 
 
 def _is_traced(*xs) -> bool:
@@ -256,8 +274,13 @@ def _solve_batch(plans, history, history_mask, weights, boundary, config) -> Ref
     def one(args):
         return _solve_one(*args, boundary=boundary, config=config)
 
-    chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
-    x, j1, j0, steps, conv, status = jax.lax.map(one, (ref, hist, mask, w), batch_size=chunk)
+    lm = isinstance(config, gauss_newton.GaussNewtonConfig)
+    if lm and config.loop == "while" and b >= QUEUE_MIN_BATCH:
+        out = _solve_queue(ref, hist, mask, w, boundary=boundary, config=config)
+    else:
+        chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
+        out = jax.lax.map(one, (ref, hist, mask, w), batch_size=chunk)
+    x, j1, j0, steps, conv, status = out
     poses = x.reshape(batch + (n, 3))
     # pinned rows are the input's rows bit for bit (apply_pins selects them)
     plan = poses if d == 3 else poses[..., :2]
