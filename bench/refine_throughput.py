@@ -99,7 +99,11 @@ def machine() -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="CI smoke: B in {1, 64}, N = 6, float64")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="CI smoke: B in {1, 256} (the per-plan and the queue path), N = 6, float64",
+    )
     p.add_argument("--solver", default="lm", help="'lm' (default backend) or 'lbfgs'")
     p.add_argument("--sizes", type=int, nargs="*", default=[1, 64, 1024, 4096, 16384])
     p.add_argument("--ns", type=int, nargs="*", default=[6, 8])
@@ -107,7 +111,7 @@ def main(argv=None) -> int:
     p.add_argument("--scipy-plans", type=int, default=100)
     args = p.parse_args(argv)
     if args.quick:
-        args.sizes, args.ns, args.dtypes, args.scipy_plans = [1, 64], [6], ["float64"], 20
+        args.sizes, args.ns, args.dtypes, args.scipy_plans = [1, 256], [6], ["float64"], 20
     jax.config.update("jax_enable_x64", True)
     print(f"# eco_jax refine throughput, solver={args.solver}, {datetime.date.today()}")
     print(f"# machine: {machine()}")
