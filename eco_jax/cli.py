@@ -11,9 +11,19 @@ import numpy as np
 
 
 def _setup_jax(dtype: str) -> None:
+    """x64 as asked, and jax's persistent compilation cache for the CLI: a second run of a
+    command loads its compiled programs from disk instead of compiling them again. The cache
+    lives in $ECO_JAX_CACHE (default ~/.cache/eco_jax/xla); ECO_JAX_CACHE=0 turns it off."""
+    import os
+    from pathlib import Path
+
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
+    cache = os.environ.get("ECO_JAX_CACHE", str(Path.home() / ".cache" / "eco_jax" / "xla"))
+    if cache != "0":
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def _demo_data(samples: int, seed: int, n: int, k: int, dt: float):

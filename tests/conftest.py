@@ -9,6 +9,7 @@ import os
 # scipy's L-BFGS-B calls BLAS on tiny vectors; a multi-threaded OpenBLAS spinning on a loaded
 # 2-core machine made each solve 15x slower. The reference is single-core, as in the paper.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("ECO_JAX_CACHE", "0")  # CLI tests: no persistent compile cache in $HOME
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
