@@ -84,17 +84,9 @@ def refine_with_ray(
 
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")
-    if options.chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {options.chunk_size}")
+    _, parts, n = stream.open_parts(source, options)
     if not ray.is_initialized():
         ray.init()
-    src = io.PlanSource(source)
-    c = options.chunk_size
-    parts = max(1, -(-src.num_rows // c))
-    n = options.n
-    if n is None:
-        first = src.read_rows(0, min(c, src.num_rows))
-        n = stream.plan_length(io.table_to_dataset(first, default_dt=options.dt))
     cpus = int(ray.cluster_resources().get("CPU", 0))
     workers = max(1, min(num_workers, parts, cpus))
     ctx = ray.data.DataContext.get_current()

@@ -236,6 +236,28 @@ def _manifest(source: io.PlanSource, options: RefineOptions, n: int) -> dict:
     }
 
 
+def open_parts(source, options: RefineOptions) -> tuple[io.PlanSource, int, int]:
+    """Open a dataset for refining in parts of ``options.chunk_size`` rows.
+
+    Returns:
+        (the source, the number of parts P >= 1, the plan length N: ``options.n`` or the
+        first part's).
+
+    Raises:
+        ValueError: chunk_size < 1, or a schema error in the input.
+    """
+    if options.chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {options.chunk_size}")
+    src = io.PlanSource(source)
+    c = options.chunk_size
+    parts = max(1, -(-src.num_rows // c))
+    n = options.n
+    if n is None:
+        first = src.read_rows(0, min(c, src.num_rows))
+        n = plan_length(io.table_to_dataset(first, default_dt=options.dt))
+    return src, parts, n
+
+
 def run(
     source: str | Path,
     out_dir: str | Path,
@@ -265,15 +287,8 @@ def run(
             holding a different run.
     """
     t0 = time.perf_counter()
-    if options.chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {options.chunk_size}")
-    src = io.PlanSource(source)
+    src, parts, n = open_parts(source, options)
     c = options.chunk_size
-    parts = max(1, -(-src.num_rows // c))
-    n = options.n
-    if n is None:
-        first = src.read_rows(0, min(c, src.num_rows))
-        n = plan_length(io.table_to_dataset(first, default_dt=options.dt))
     done = io.open_output(out_dir, _manifest(src, options, n))
     stray = sorted(i for i in done if i >= parts)
     if stray:
