@@ -278,7 +278,7 @@ def _solve_batch(plans, history, history_mask, weights, boundary, config) -> Ref
     if lm and config.loop == "while" and b >= QUEUE_MIN_BATCH:
         out = _solve_queue(ref, hist, mask, w, boundary=boundary, config=config)
     else:
-        chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
+        chunk = 8 if lm else 1
         out = jax.lax.map(one, (ref, hist, mask, w), batch_size=chunk)
     x, j1, j0, steps, conv, status = out
     poses = x.reshape(batch + (n, 3))

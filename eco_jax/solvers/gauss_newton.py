@@ -374,6 +374,14 @@ def _run(x0, problem, weights, config):
     return x, state
 
 
+def start_score(value, converged):
+    """What picks between starts (lower wins): the final objective, non-finite as +inf, plus
+    sqrt(eps) (1 + |f|) for an unconverged run, so near-ties go to a converged start."""
+    value = jnp.where(jnp.isfinite(value), value, jnp.inf)
+    tie = jnp.sqrt(jnp.finfo(value.dtype).eps) * (1.0 + jnp.abs(value))
+    return value + jnp.where(converged, 0.0, tie)
+
+
 def _run_starts(x0, problem, weights, config):
     """Run from x0 and the relaxed-heading start; keep the lower final objective.
 
@@ -383,10 +391,7 @@ def _run_starts(x0, problem, weights, config):
         return _run(x0, problem, weights, config)
     starts = jnp.stack([x0, relaxed_start(x0, problem, weights)])
     xs, states = jax.vmap(lambda s: _run(s, problem, weights, config))(starts)
-    values = jnp.where(jnp.isfinite(states.value), states.value, jnp.inf)
-    # ties within sqrt(eps) (relative) go to a converged start
-    tie = jnp.sqrt(jnp.finfo(x0.dtype).eps) * (1.0 + jnp.abs(values))
-    best = jnp.argmin(values + jnp.where(states.converged, 0.0, tie))
+    best = jnp.argmin(start_score(states.value, states.converged))
     state = jax.tree.map(lambda a: a[best], states)
     return xs[best], state._replace(num_steps=jnp.max(states.num_steps))
 

@@ -140,12 +140,9 @@ def solve_batch(
     out_x = _put(out_x, lane_job, lane_x)
     out_s = _put(out_s, lane_job, lane_s)
 
-    value = jnp.where(jnp.isfinite(out_s.value), out_s.value, jnp.inf)
     if config.multistart:
         ran = jnp.arange(total) < n_jobs
-        value = jnp.where(ran, value, jnp.inf)
-        tie = jnp.sqrt(jnp.finfo(x0.dtype).eps) * (1.0 + jnp.abs(value))
-        score = value + jnp.where(out_s.converged, 0.0, tie)
+        score = jnp.where(ran, gn.start_score(out_s.value, out_s.converged), jnp.inf)
         second = b + jnp.argsort(order)  # job index of each plan's second start
         use2 = score[second] < score[:b]
         best = jnp.where(use2, second, jnp.arange(b))
