@@ -20,7 +20,7 @@ import numpy as np
 from . import cost
 from ._types import ArrayLike
 from .boundary import Boundary, check_boundary, make_problem
-from .solvers import gauss_newton, lbfgs, lm_queue
+from .solvers import gauss_newton, lbfgs, lm_lanes
 from .trajectory import DEFAULT_DT, as_poses
 
 # status codes (res.status)
@@ -53,10 +53,12 @@ class RefineResult(NamedTuple):
     status: ArrayLike
 
 
-# below this many plans the per-plan LM solve (both starts side by side, lax.map over chunks of 8)
-# was as fast or faster (measured us/plan, per-plan / queue: B = 4: 360 / 450, 16: 298 / 421,
-# 64: 287 / 299, 256: 290 / 176, 4096: 288 / 131)
-QUEUE_MIN_BATCH = 128
+# LM batches of at least this many plans run on the batch-last lanes (``solvers.lm_lanes``);
+# the per-plan solve (``gauss_newton.solve`` under lax.map) is kept for the exact Hessian, the
+# fixed-count loop, and as the tests' reference. The lanes were as fast or faster at every size
+# measured (us/plan, per-plan / lanes, N = 6, 2 cores: B = 1: 822 / 686, 4: 250 / 241,
+# 16: 233 / 176, 64: 275 / 170, 256: 283 / 71, 4096: 288 / 35)
+QUEUE_MIN_BATCH = 1
 
 
 def _finish(ref, problem, weights, res):
@@ -86,9 +88,9 @@ def _solve_one(ref, history, history_mask, weights, *, boundary, config):
 
 
 def _solve_queue(ref, hist, mask, w, *, boundary, config):
-    """LM over the whole batch as a work queue (``solvers.lm_queue``)."""
+    """LM over the whole batch on batch-last lanes, as a work queue (``solvers.lm_lanes``)."""
     problems = jax.vmap(make_problem, in_axes=(0, 0, 0, None))(ref, hist, mask, boundary)
-    res = lm_queue.solve_batch(ref, problems, w, config)
+    res = lm_lanes.solve_batch(ref, problems, w, config)
     return jax.vmap(_finish)(ref, problems, w, res)
 
 
@@ -275,7 +277,8 @@ def _solve_batch(plans, history, history_mask, weights, boundary, config) -> Ref
         return _solve_one(*args, boundary=boundary, config=config)
 
     lm = isinstance(config, gauss_newton.GaussNewtonConfig)
-    if lm and config.loop == "while" and b >= QUEUE_MIN_BATCH:
+    lanes = lm and config.loop == "while" and config.hessian == "gauss_newton"
+    if lanes and b >= QUEUE_MIN_BATCH:
         out = _solve_queue(ref, hist, mask, w, boundary=boundary, config=config)
     else:
         chunk = 8 if lm else 1

@@ -2,7 +2,8 @@
 
 The closed-loop use calls ``refine`` every 100-250 ms with new plans, histories and weights of
 the same shapes; each call must reuse the compiled batch solver. Traces are counted by wrapping
-the per-plan function that ``_solve_batch`` traces, and compilations by the jit cache size.
+``_finish`` (traced once per compilation on both the lanes and the per-plan path), and
+compilations by the jit cache size.
 """
 
 import importlib
@@ -23,13 +24,13 @@ refine_mod = importlib.import_module(
 def test_no_retrace_with_same_shapes(monkeypatch, solver, dtype):
     plans, hist, mask, _ = helpers.real_plans(n=6, limit=8, seed=5)
     calls = []
-    original = refine_mod._solve_one
+    original = refine_mod._finish
 
     def counting(*args, **kwargs):
         calls.append(1)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(refine_mod, "_solve_one", counting)
+    monkeypatch.setattr(refine_mod, "_finish", counting)
     refine_mod._solve_batch.clear_cache()
     rng = np.random.default_rng(0)
     for i in range(3):

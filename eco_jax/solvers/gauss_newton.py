@@ -72,8 +72,8 @@ class GaussNewtonConfig:
         hessian: "gauss_newton" (2 J^T J, default: on 1,024 real-log plans median 5 / p95 24
             iterations against 15 / 27 for "exact", same objectives) or "exact".
         multistart: also start from ``relaxed_start`` and keep the lower objective (``solve``
-            runs both starts; the batch queue ``lm_queue.solve_batch`` runs the second only
-            where the relaxed headings differ from the plan's by > ``lm_queue.RELAXED_GAP``).
+            runs both starts; the batch lanes ``lm_lanes.solve_batch`` run the second only
+            where the relaxed headings differ from the plan's by > ``lm_lanes.RELAXED_GAP``).
         implicit_diff: differentiate the solution by the implicit function theorem.
     """
 

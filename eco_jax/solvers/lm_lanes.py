@@ -1,0 +1,573 @@
+"""Levenberg-Marquardt on batch-last lanes: ``gauss_newton.update``'s iteration, written by hand.
+
+The per-plan backend (``gauss_newton``) forms r, J^T r and J^T J with autodiff and a dense
+(3N, 3N) Cholesky per plan; vmapped over a batch that costs about 8 us per plan-iteration on a
+2-core CPU (the batched ``cholesky`` and the small dense products dominate). This module runs the
+same Levenberg-Marquardt iteration (same model, damping, gain ratio, working-precision stop and
+stopping test; ``tests/test_lm_lanes.py`` checks the iterates against ``gauss_newton.update``) on
+arrays whose LAST axis is the batch ("lanes"), so that every operation is one elementwise loop
+over the lanes, and exploits the structure of ECO's Gauss-Newton system:
+
+Notation (L lanes; z rows 0..M-1 = A anchored rows, then N plan rows j = 0..N-1)
+    x        (3, N, L)  plan poses, coordinate-major (x, y, theta)
+    Q        (N, N)     per lane, pentadiagonal: the Gauss-Newton Hessian of S, D and the pins
+                        for ONE coordinate (S and D treat x, y and theta alike; the wrap has
+                        slope 1); stored as the bands Q[j, j], Q[j, j-1], Q[j, j-2]
+    H_p      (2N, 2N)   the position block, unknowns interleaved (x_0, y_0, x_1, ...):
+                        Q (x) I_2 + 2 J_C^T J_C; a turn residual touches three consecutive rows,
+                        so H_p is banded with lower bandwidth 5
+    H_theta  = Q        the heading block; headings and positions never share a residual, so
+                        H = diag(H_p, H_theta) and each block gets its own banded Cholesky
+    damping  (H + lam diag(scale)) d = -g, scale = diag(H) + max(diag(H)) eps + eps (as the
+             per-plan backend), predicted decrease -(g.d + d.H.d / 2) with
+             d.H.d = -g.d - lam sum(scale d^2) (exact in exact arithmetic: A d = -g)
+
+The lane work queue (``solve_lanes``) keeps every lane busy: a lane whose job converged or hit
+``maxiter`` writes its result and takes the next job. Its state is only (x, lam, nu, steps,
+converged): each trip re-linearises at x, so a refill is a copy of the job's start pose.
+"""
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .. import cost
+from .._types import Array, Bool, Float, Int
+from ..boundary import Problem
+from ..trajectory import triple_mask
+from ._result import SolverResult, default_tol
+from .gauss_newton import GaussNewtonConfig, start_score
+
+BANDWIDTH = 5  # lower bandwidth of H_p: rows j and j + 2 share a residual, 2 unknowns per row
+RELAXED_GAP = 0.5  # rad: a second start runs where max |wrap(relaxed - own heading)| exceeds it
+LANES = 128  # measured on 2 cores, N = 6, B = 4096: 64 / 128 / 256 lanes
+
+
+class LaneProblem(NamedTuple):
+    """ECO problems, batch last (leaf shapes below end in L).
+
+    Attributes:
+        ref: (3, N, L) the policies' plans x0.
+        anchor: (3, A, L) anchored poses (zeros where missing).
+        anchor_valid: (A, L) bool, anchored rows that exist.
+        tri: (M-2, L) 1.0 where the triple of z rows (t, t+1, t+2) exists, else 0.0.
+        pinned: (N, L) bool, plan rows held at `ref`.
+        w_s, w_c, w_d: (L,) ECO weights.
+    """
+
+    ref: Float[Array, "3 N L"]
+    anchor: Float[Array, "3 A L"]
+    anchor_valid: Bool[Array, "A L"]
+    tri: Float[Array, "M2 L"]
+    pinned: Bool[Array, "N L"]
+    w_s: Float[Array, "L"]
+    w_c: Float[Array, "L"]
+    w_d: Float[Array, "L"]
+
+
+def lane_problems(problems: Problem, weights: cost.Weights) -> LaneProblem:
+    """Batch-last copy of batched problems (leading dim B on every leaf) and (B,) weights."""
+    valid = jnp.concatenate([problems.anchor_valid, jnp.ones(problems.pinned.shape, bool)], axis=1)
+    tri = jax.vmap(triple_mask)(valid)
+    dtype = problems.ref.dtype
+    return LaneProblem(
+        ref=jnp.transpose(problems.ref, (2, 1, 0)),
+        anchor=jnp.transpose(problems.anchor, (2, 1, 0)),
+        anchor_valid=problems.anchor_valid.T,
+        tri=tri.T.astype(dtype),
+        pinned=problems.pinned.T,
+        w_s=jnp.asarray(weights.w_s, dtype),
+        w_c=jnp.asarray(weights.w_c, dtype),
+        w_d=jnp.asarray(weights.w_d, dtype),
+    )
+
+
+def _lanewise(fn):
+    """Run `fn` with numpy rank promotion allowed: batch-last code broadcasts (L,) per-lane
+    scalars against (..., L) rows on purpose (the tests raise on implicit promotion)."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.numpy_rank_promotion("allow"):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
+def _wrap(a):
+    """``trajectory.wrap`` as a - 2 pi round(a / 2 pi): the same angle in [-pi, pi] (ties at
+    +-pi may land on either end), several times cheaper on the CPU than the floating mod."""
+    return a - (2.0 * jnp.pi) * jnp.round(a * (0.5 / jnp.pi))
+
+
+def _pad(v, before: int, after: int):
+    """Zero-pad the row axis (second to last) of a (..., T, L) array."""
+    widths = [(0, 0)] * v.ndim
+    widths[v.ndim - 2] = (before, after)
+    return jnp.pad(v, widths)
+
+
+class Linearization(NamedTuple):
+    """Residuals, objective and gradient at x (the Hessian bands when asked for).
+
+    Attributes:
+        resid: (R, L) every weighted residual (S, C, D, pins); f = the sum of their squares.
+        value: (L,) f(x) = ``cost.solver_objective``.
+        grad: (3, N, L) gradient of f.
+        hess_p: (BANDWIDTH + 1, 2N, L) bands of H_p: hess_p[k, s] = H_p[s, s - k], s = 2 j + c;
+            or None.
+        hess_t: (3, N, L) bands of H_theta = Q: hess_t[k, j] = Q[j, j - k]; or None.
+    """
+
+    resid: Float[Array, "R L"]
+    value: Float[Array, "L"]
+    grad: Float[Array, "3 N L"]
+    hess_p: Float[Array, "6 n L"] | None
+    hess_t: Float[Array, "3 N L"] | None
+
+
+@_lanewise
+def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -> Linearization:
+    """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H = 2 J^T J at x, by hand.
+
+    Same residuals as ``cost.residuals`` (S, C, D and the pin penalty; see ``cost``); row t of
+    S and C touches z rows t, t+1, t+2, which is what the pads below spell out.
+    """
+    n_anchor, n = lp.anchor.shape[1], x.shape[1]
+    pinned = lp.pinned
+    xp = jnp.where(pinned, lp.ref, x)
+    z = jnp.concatenate([lp.anchor, xp], axis=1)  # (3, M, L)
+    sws, swc, swd = jnp.sqrt(lp.w_s), jnp.sqrt(lp.w_c), jnp.sqrt(lp.w_d)
+
+    d2 = z[:, 2:] - 2.0 * z[:, 1:-1] + z[:, :-2]
+    d2 = jnp.concatenate([d2[:2], _wrap(d2[2:])], axis=0)
+    r_s = (sws * lp.tri) * d2  # (3, M-2, L)
+
+    a = z[:2, 1:-1] - z[:2, :-2]
+    b = z[:2, 2:] - z[:2, 1:-1]
+    cross = a[0] * b[1] - a[1] * b[0]
+    excess = jnp.abs(cross) - cost.TURN_THRESHOLD
+    long_a = a[0] ** 2 + a[1] ** 2 > cost.MIN_TURN_SEGMENT**2
+    long_b = b[0] ** 2 + b[1] ** 2 > cost.MIN_TURN_SEGMENT**2
+    gate = (lp.tri > 0) & long_a & long_b & (excess > 0)
+    r_c = jnp.where(gate, swc * excess, 0.0)  # (M-2, L)
+
+    dev = xp - lp.ref
+    dev = jnp.concatenate([dev[:2], _wrap(dev[2:])], axis=0)
+    r_d = swd * dev  # (3, N, L), zero on pinned rows
+    half = jnp.sqrt(jnp.asarray(0.5, x.dtype))
+    r_p = half * jnp.where(pinned, x - lp.ref, 0.0)
+    lanes = x.shape[-1]
+    resid = jnp.concatenate(
+        [r_s.reshape(-1, lanes), r_c, r_d.reshape(-1, lanes), r_p.reshape(-1, lanes)]
+    )
+    value = jnp.sum(resid**2, axis=0)
+
+    g_s = _pad(r_s, 2, 0) - 2.0 * _pad(r_s, 1, 1) + _pad(r_s, 0, 2)  # (3, M, L)
+    sgn = jnp.where(gate, jnp.sign(cross), 0.0) * swc
+    da = jnp.stack([b[1], -b[0]])  # dc/da
+    db = jnp.stack([-a[1], a[0]])  # dc/db
+    u0, u1, u2 = -sgn * da, sgn * (da - db), sgn * db  # dr_c[t]/dp at z rows t, t+1, t+2
+    g_c = _pad(r_c * u0, 0, 2) + _pad(r_c * u1, 1, 1) + _pad(r_c * u2, 2, 0)  # (2, M, L)
+    g_c = jnp.concatenate([g_c, jnp.zeros_like(g_c[:1])], axis=0)
+    grad = 2.0 * ((sws * g_s + g_c)[:, n_anchor:] + swd * r_d)
+    grad = jnp.where(pinned, 2.0 * half * r_p, grad)
+    if not hessian:
+        return Linearization(resid, value, grad, None, None)
+
+    free = ~pinned
+    free1 = free & _pad(free, 1, 0)[:-1]  # rows j and j - 1 both free
+    free2 = free & _pad(free, 2, 0)[:-2]
+    # Q, the Hessian of S, D and the pins for one coordinate; plan row j is z row r = A + j
+    t2, t1, t0 = (_pad(lp.tri, s, 2 - s)[n_anchor:] for s in (2, 1, 0))  # tri[r - s]
+    q0 = jnp.where(free, 2.0 * lp.w_s * (t2 + 4.0 * t1 + t0) + 2.0 * lp.w_d, 1.0)
+    q1 = jnp.where(free1, -4.0 * lp.w_s * (t2 + t1), 0.0)
+    q2 = jnp.where(free2, 2.0 * lp.w_s * t2, 0.0)
+
+    def at(u, s):  # u[:, r - s] for the plan rows r (zero outside)
+        return _pad(u, s, 2 - s)[:, n_anchor:]
+
+    def outer(p, q, s, c, c2):  # p[c] q[c2] of residual r - s
+        return at(p[c : c + 1] * q[c2 : c2 + 1], s)[0]
+
+    def blk0(c, c2):  # turn part of block (j, j)
+        return 2.0 * (outer(u2, u2, 2, c, c2) + outer(u1, u1, 1, c, c2) + outer(u0, u0, 0, c, c2))
+
+    def blk1(c, c2):  # block (j, j - 1)
+        return 2.0 * (outer(u2, u1, 2, c, c2) + outer(u1, u0, 1, c, c2))
+
+    def blk2(c, c2):  # block (j, j - 2)
+        return 2.0 * outer(u2, u0, 2, c, c2)
+
+    def inter(even, odd):  # (N, L) pair -> (2N, L), s = 2 j + c
+        return jnp.stack([even, odd], axis=1).reshape((2 * n,) + even.shape[1:])
+
+    m0, m1, m2 = free.astype(x.dtype), free1.astype(x.dtype), free2.astype(x.dtype)
+    bands = [
+        inter(m0 * blk0(0, 0) + q0, m0 * blk0(1, 1) + q0),
+        inter(m1 * blk1(0, 1), m0 * blk0(1, 0)),
+        inter(m1 * blk1(0, 0) + q1, m1 * blk1(1, 1) + q1),
+        inter(m2 * blk2(0, 1), m1 * blk1(1, 0)),
+        inter(m2 * blk2(0, 0) + q2, m2 * blk2(1, 1) + q2),
+        inter(jnp.zeros_like(q0), m2 * blk2(1, 0)),
+    ]
+    return Linearization(resid, value, grad, jnp.stack(bands), jnp.stack([q0, q1, q2]))
+
+
+def band_solve(bands: list, rhs: list) -> list:
+    """Solve A d = rhs per lane for symmetric positive definite banded A (Cholesky, unrolled).
+
+    Args:
+        bands: bands[k][i] = A[i, i - k], k = 0 .. w, each (L,) (entries with i - k < 0 are
+            ignored).
+        rhs: n right-hand side rows (L,).
+
+    Returns:
+        d as n rows (L,); NaN where A is not positive definite (the caller rejects non-finite
+        steps).
+    """
+    w, n = len(bands) - 1, len(rhs)
+    low = {}
+    inv = [None] * n
+    for i in range(n):
+        for j in range(max(0, i - w), i + 1):
+            s = bands[i - j][i]
+            for k in range(max(0, i - w), j):
+                s = s - low[i, k] * low[j, k]
+            if i == j:
+                inv[i] = lax.rsqrt(s)
+            else:
+                low[i, j] = s * inv[j]
+    y = [None] * n
+    for i in range(n):
+        s = rhs[i]
+        for k in range(max(0, i - w), i):
+            s = s - low[i, k] * y[k]
+        y[i] = s * inv[i]
+    d = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, min(n, i + w + 1)):
+            s = s - low[k, i] * d[k]
+        d[i] = s * inv[i]
+    return d
+
+
+def _materialize(go, fn, *args):
+    """fn(*args), its outputs written to memory: XLA's CPU fusion otherwise copies a long
+    elementwise chain into every consumer (measured: the trial evaluation ran six times per
+    iteration, 9 us per lane instead of about 2). ``lax.optimization_barrier`` is removed
+    before fusion on the CPU; the branches of a conditional with a run-time predicate are not
+    fused into their users. `go` must be true at run time (XLA cannot prove it)."""
+    out_shape = jax.eval_shape(fn, *args)
+    return lax.cond(
+        go,
+        lambda a: fn(*a),
+        lambda a: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape),
+        args,
+    )
+
+
+class LaneState(NamedTuple):
+    """What a lane carries between iterations (everything else is recomputed at x)."""
+
+    damping: Float[Array, "L"]  # lam
+    nu: Float[Array, "L"]  # Nielsen's rejection multiplier
+    num_steps: Int[Array, "L"]
+    converged: Bool[Array, "L"]
+
+
+class StepInfo(NamedTuple):
+    """The objective and gradient norm at the returned x (for results and stopping)."""
+
+    value: Float[Array, "L"]
+    grad_norm: Float[Array, "L"]
+
+
+@_lanewise
+def update(
+    x: Float[Array, "3 N L"], state: LaneState, lp: LaneProblem, config: GaussNewtonConfig
+) -> tuple[Float[Array, "3 N L"], LaneState, StepInfo]:
+    """One safeguarded LM iteration per lane (``gauss_newton.update``, batch last).
+
+    A lane already converged (flag set, or its gradient test met at x) is returned unchanged.
+    """
+    if config.hessian != "gauss_newton":
+        raise ValueError("lm_lanes supports GaussNewtonConfig.hessian='gauss_newton' only")
+    dtype = x.dtype
+    tol = default_tol(dtype) if config.tol is None else config.tol
+    eps = jnp.finfo(dtype).eps
+    n = x.shape[1]
+    go = state.num_steps[0] >= 0  # always true, unknown to the compiler (see _materialize)
+    lin = _materialize(go, linearize, x, lp)
+    gnorm = jnp.sqrt(jnp.sum(lin.grad**2, axis=(0, 1)))
+    frozen = state.converged | (gnorm <= tol * (1.0 + lin.value))
+
+    lam = state.damping
+    top = jnp.maximum(jnp.max(lin.hess_p[0], axis=0), jnp.max(lin.hess_t[0], axis=0))
+    scale_p = lin.hess_p[0] + top * eps + eps  # Marquardt's scaling, as gauss_newton.update
+    scale_t = lin.hess_t[0] + top * eps + eps
+    g_p = jnp.transpose(lin.grad[:2], (1, 0, 2)).reshape((2 * n, lam.shape[0]))  # s = 2 j + c
+    g_t = lin.grad[2]
+
+    def solve(hp, gp, ht, gt):
+        def rows(a):
+            return [a[i] for i in range(a.shape[0])]
+
+        d_p = band_solve([rows(hp[0] + lam * scale_p)] + [rows(v) for v in hp[1:]], rows(-gp))
+        d_t = band_solve([rows(ht[0] + lam * scale_t)] + [rows(v) for v in ht[1:]], rows(-gt))
+        return jnp.stack(d_p), jnp.stack(d_t)
+
+    d_p, d_t = _materialize(go, solve, lin.hess_p, g_p, lin.hess_t, g_t)
+    gd = jnp.sum(g_p * d_p, axis=0) + jnp.sum(g_t * d_t, axis=0)
+    dsd = jnp.sum(scale_p * d_p**2, axis=0) + jnp.sum(scale_t * d_t**2, axis=0)
+    pred = -0.5 * gd + 0.5 * lam * dsd  # -(g.d + d.H.d / 2) with d.H.d = -g.d - lam d.S.d
+    d = jnp.concatenate([jnp.transpose(d_p.reshape((n, 2, -1)), (1, 0, 2)), d_t[None]])
+
+    xt = x + d
+    trial = _materialize(go, lambda v, p: linearize(v, p, hessian=False), xt, lp)
+    dr = trial.resid - lin.resid
+    actual = -jnp.sum(dr * (2.0 * lin.resid + dr), axis=0)  # f(x) - f(x + d), no cancellation
+    finite = jnp.isfinite(trial.value) & jnp.isfinite(gd)
+    ok = finite & (pred > 0)
+    rho = jnp.where(ok, actual / jnp.where(ok, pred, 1.0), -1.0)
+    noise = 16.0 * eps * (1.0 + lin.value)
+    flat = finite & (pred <= noise) & (lam <= 1.0)
+    gnorm_t = jnp.sqrt(jnp.sum(trial.grad**2, axis=(0, 1)))
+    grad_down = gnorm_t < gnorm
+    by_grad = flat & grad_down & (actual >= -noise)
+    accept = ((ok & (rho > config.accept)) | by_grad) & ~frozen
+    shrink = jnp.where(by_grad, 1.0 / 3.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3))
+    damping = jnp.where(accept, lam * shrink, lam * state.nu)
+    damping = jnp.clip(damping, eps, 1.0 / eps)
+    nu = jnp.where(accept, 2.0, 2.0 * state.nu)
+
+    value = jnp.where(accept, trial.value, lin.value)
+    gnorm_new = jnp.where(accept, gnorm_t, gnorm)
+    converged = frozen | (gnorm_new <= tol * (1.0 + value)) | (flat & ~grad_down)
+    new = LaneState(
+        damping=jnp.where(frozen, lam, damping),
+        nu=jnp.where(frozen, state.nu, nu),
+        num_steps=state.num_steps + jnp.where(frozen, 0, 1).astype(jnp.int32),
+        converged=converged,
+    )
+    return jnp.where(accept, xt, x), new, StepInfo(value, gnorm_new)
+
+
+class LaneResult(NamedTuple):
+    """Per-job outcome of ``solve_lanes`` (batch last)."""
+
+    x: Float[Array, "3 N J"]
+    value: Float[Array, "J"]
+    grad_norm: Float[Array, "J"]
+    num_steps: Int[Array, "J"]
+    converged: Bool[Array, "J"]
+    trips: Int[Array, ""] = 0  # loop trips (lane-iterations / lanes: the queue's utilisation)
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda a: jnp.take(a, idx, axis=-1, mode="clip"), tree)
+
+
+@_lanewise
+def solve_lanes(
+    starts: Float[Array, "3 N J"],
+    plan_of: Int[Array, "J"],
+    n_jobs: Int[Array, ""],
+    lp: LaneProblem,
+    config: GaussNewtonConfig,
+    lanes: int,
+) -> LaneResult:
+    """Run LM job by job on `lanes` lanes: job j solves plan ``plan_of[j]`` from ``starts[..., j]``.
+
+    Jobs ``>= n_jobs`` are never run (their result is their start, converged False, 0 steps).
+
+    Args:
+        starts: (3, N, J) start poses, batch last.
+        plan_of: (J,) the plan (column of `lp`) of each job.
+        n_jobs: how many jobs run (dynamic, <= J).
+        lp: (3, N, B)-style lane problems of the B plans.
+        config: LM settings (``maxiter``, ``tol``, ``damping``, ``accept``).
+        lanes: static lane count (<= J).
+
+    Returns:
+        LaneResult per job.
+    """
+    total = starts.shape[-1]
+    dtype = starts.dtype
+    lanes = max(1, min(lanes, total))
+
+    def fresh(k):
+        return LaneState(
+            damping=jnp.full((k,), config.damping, dtype),
+            nu=jnp.full((k,), 2.0, dtype),
+            num_steps=jnp.zeros((k,), jnp.int32),
+            converged=jnp.zeros((k,), bool),
+        )
+
+    out = LaneResult(
+        x=starts,
+        value=jnp.zeros((total,), dtype),
+        grad_norm=jnp.zeros((total,), dtype),
+        num_steps=jnp.zeros((total,), jnp.int32),
+        converged=jnp.zeros((total,), bool),
+    )
+    lane_job = jnp.arange(lanes)
+    carry = (out, lane_job, starts[..., :lanes], fresh(lanes), jnp.asarray(lanes), jnp.asarray(0))
+
+    def cond(c):
+        return jnp.any(c[1] < n_jobs)
+
+    def body(c):
+        out, lane_job, x, state, nxt, trips = c
+        live = lane_job < n_jobs
+        prob = _take(lp, jnp.take(plan_of, lane_job, mode="clip"))
+        x, state, info = update(x, state, prob, config)
+        fin = live & (state.converged | (state.num_steps >= config.maxiter))
+        dest = jnp.where(fin, lane_job, total)
+
+        def put(a, v):
+            return a.at[..., dest].set(v, mode="drop")
+
+        out = LaneResult(
+            x=put(out.x, x),
+            value=put(out.value, info.value),
+            grad_norm=put(out.grad_norm, info.grad_norm),
+            num_steps=put(out.num_steps, state.num_steps),
+            converged=put(out.converged, state.converged),
+        )
+        new_job = nxt + jnp.cumsum(fin) - 1
+        take = fin & (new_job < n_jobs)
+        lane_job = jnp.where(fin, jnp.where(take, new_job, total), lane_job)
+        x = jnp.where(take, jnp.take(starts, new_job, axis=-1, mode="clip"), x)
+        state = jax.tree.map(lambda f, s: jnp.where(take, f, s), fresh(lanes), state)
+        return out, lane_job, x, state, nxt + jnp.sum(fin), trips + 1
+
+    out, *_, trips = lax.while_loop(cond, body, carry)
+    return out._replace(trips=trips)
+
+
+@_lanewise
+def relaxed_headings(x0: Float[Array, "3 N L"], lp: LaneProblem) -> Float[Array, "N L"]:
+    """``gauss_newton.relaxed_start``'s headings, batch last: the minimiser of the heading terms
+    without the wrap, after unwrapping the heading path row by row (one banded solve with Q).
+
+    Returns:
+        (N, L) headings; the plan's own where the solve is not finite.
+    """
+    n_anchor, n = lp.anchor.shape[1], x0.shape[1]
+    valid = [lp.anchor_valid[a] for a in range(n_anchor)] + [None] * n  # plan rows always exist
+    theta = [lp.anchor[2, a] for a in range(n_anchor)] + [x0[2, j] for j in range(n)]
+    first = theta[n_anchor]  # the first existing row's heading
+    for i in reversed(range(n_anchor)):
+        first = jnp.where(valid[i], theta[i], first)
+    u, prev = [], first
+    for i, t in enumerate(theta):
+        step = prev + _wrap(t - prev)
+        prev = step if valid[i] is None else jnp.where(valid[i], step, prev)
+        u.append(prev)
+    uz = jnp.stack(u)  # (M, L)
+    d2 = lp.tri * (uz[2:] - 2.0 * uz[1:-1] + uz[:-2])
+    g = 2.0 * lp.w_s * (_pad(d2, 2, 0) - 2.0 * _pad(d2, 1, 1) + _pad(d2, 0, 2))[n_anchor:]
+    g = jnp.where(lp.pinned, 0.0, g)
+    q = linearize(x0, lp).hess_t
+    d = band_solve([[v[i] for i in range(n)] for v in q], [-g[i] for i in range(n)])
+    up = uz[n_anchor:] + jnp.stack(d)
+    ok = jnp.all(jnp.isfinite(up), axis=0)
+    return jnp.where(ok, up, x0[2])
+
+
+@jax.custom_jvp
+def _implicit(x: Float[Array, "B N 3"], problems: Problem, weights: cost.Weights):
+    """The identity on the solutions x*, with the implicit function theorem's tangent."""
+    return x
+
+
+@_implicit.defjvp
+def _implicit_jvp(primals, tangents):
+    """dx* = -H^{-1} (d/dtheta grad f) dtheta per plan, H the exact Hessian of
+    ``cost.solver_objective`` at x* (what ``gauss_newton.solve``'s ``custom_root`` computes)."""
+    x, problems, weights = primals
+    _, d_problems, d_weights = tangents
+
+    def one(x, p, w, dp, dw):
+        def grad(p, w):
+            return jax.grad(cost.solver_objective)(x, p, w)
+
+        _, rhs = jax.jvp(grad, (p, w), (dp, dw))
+        h = jax.hessian(cost.solver_objective)(x, p, w).reshape(x.size, x.size)
+        return (-jnp.linalg.solve(h, rhs.ravel())).reshape(x.shape)
+
+    return x, jax.vmap(one)(x, problems, weights, d_problems, d_weights)
+
+
+@_lanewise
+def solve_batch(
+    x0: Float[Array, "B N 3"],
+    problems: Problem,
+    weights: cost.Weights,
+    config: GaussNewtonConfig,
+    lanes: int | None = None,
+) -> SolverResult:
+    """Minimise ``cost.solver_objective`` for every plan of a batch (results as
+    ``vmap(gauss_newton.solve)``), on ``lanes`` batch-last lanes.
+
+    With ``config.multistart`` a plan also runs from its relaxed headings (a second job) where
+    they differ from its own by more than ``RELAXED_GAP`` (on 1,368 real-log plans the relaxed
+    start won only above 1.2 rad; 20 % of plans exceed 0.5 rad), and keeps the lower objective
+    (ties to a converged run, ``gauss_newton.start_score``).
+
+    Args:
+        x0: (B, N, 3) initial plans (the policies' plans).
+        problems: batched ECO problems (leading dim B on every leaf).
+        weights: ECO weights, each leaf (B,).
+        config: LM settings (``hessian`` must be "gauss_newton").
+        lanes: jobs advanced together (default ``LANES``).
+
+    Returns:
+        SolverResult with leading dim B; ``num_steps`` is the larger count of a plan's jobs.
+        Differentiable (implicit function theorem, forward and reverse mode) with respect to
+        `problems` and `weights` when ``config.implicit_diff``.
+    """
+    sg = lax.stop_gradient
+    b = x0.shape[0]
+    lp = lane_problems(jax.tree.map(sg, problems), jax.tree.map(sg, weights))
+    starts = jnp.transpose(sg(x0), (2, 1, 0))  # (3, N, B)
+    plan_of = jnp.arange(b)
+    n_jobs = jnp.asarray(b)
+    if config.multistart:
+        relaxed = relaxed_headings(starts, lp)
+        gap = jnp.max(jnp.abs(_wrap(relaxed - starts[2])), axis=0)
+        flag = gap > RELAXED_GAP
+        order = jnp.argsort(~flag, stable=True)  # flagged plans first
+        second = starts.at[2].set(relaxed)
+        plan_of = jnp.concatenate([plan_of, order])
+        starts = jnp.concatenate([starts, second[..., order]], axis=-1)
+        n_jobs = b + jnp.sum(flag)
+    out = solve_lanes(starts, plan_of, n_jobs, lp, config, LANES if lanes is None else lanes)
+    best = jnp.arange(b)
+    steps = out.num_steps[:b]
+    if config.multistart:
+        ran = jnp.arange(starts.shape[-1]) < n_jobs
+        score = jnp.where(ran, start_score(out.value, out.converged), jnp.inf)
+        two = b + jnp.argsort(order)  # job index of each plan's second start
+        best = jnp.where(score[two] < score[:b], two, best)
+        steps = jnp.maximum(steps, jnp.where(ran[two], out.num_steps[two], 0))
+    x = jnp.transpose(out.x[..., best], (2, 1, 0))
+    if config.implicit_diff:
+        x = _implicit(x, problems, weights)
+    return SolverResult(
+        x=apply_pins_batch(x, problems),
+        value=out.value[best],
+        grad_norm=out.grad_norm[best],
+        num_steps=steps,
+        converged=out.converged[best],
+    )
+
+
+def apply_pins_batch(x: Float[Array, "B N 3"], problems: Problem) -> Float[Array, "B N 3"]:
+    """Pinned rows are the policy's rows bit for bit (``boundary.apply_pins`` over a batch)."""
+    return jnp.where(problems.pinned[..., None], problems.ref, x)

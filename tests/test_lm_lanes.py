@@ -1,0 +1,186 @@
+"""The batch-last LM lanes (solvers/lm_lanes.py) against the per-plan LM solve they replace.
+
+References: ``gauss_newton`` (autodiff residual Jacobian, dense Cholesky) on real-log plans. The
+hand-written linearisation must equal autodiff's, one lane iteration must equal
+``gauss_newton.update``, and the queue must give the same answers (same iterations, scheduled
+differently, second starts skipped where they cannot win) and the same implicit gradients.
+"""
+
+import importlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import eco_jax as eco
+from eco_jax import cost
+from eco_jax.boundary import Boundary, make_problem
+from eco_jax.solvers import GaussNewtonConfig, gauss_newton, lm_lanes
+
+from . import helpers
+
+refine_module = importlib.import_module("eco_jax.refine")
+
+
+def _batch(limit, seed=0):
+    plans, hist, mask, _ = helpers.real_plans(n=6, stride=0.5, limit=limit, seed=seed)
+    return jnp.asarray(plans), jnp.asarray(hist), jnp.asarray(mask)
+
+
+def _problems(plans, hist, mask):
+    return jax.vmap(make_problem, in_axes=(0, 0, 0, None))(plans, hist, mask, Boundary())
+
+
+def test_queue_matches_the_per_plan_solve(x64):
+    plans, hist, mask = _batch(160)
+    problems = _problems(plans, hist, mask)
+    b = plans.shape[0]
+    w = cost.Weights(*(jnp.full((b,), v) for v in cost.Weights()))
+    cfg = GaussNewtonConfig()
+    per_plan = jax.jit(jax.vmap(gauss_newton.solve, in_axes=(0, 0, 0, None)), static_argnums=3)
+    ref = per_plan(plans, problems, w, cfg)
+    for lanes in (7, lm_lanes.LANES):  # a lane count that does not divide the jobs, the default
+        got = jax.jit(lm_lanes.solve_batch, static_argnums=(3, 4))(plans, problems, w, cfg, lanes)
+        np.testing.assert_allclose(got.value, ref.value, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(got.converged, ref.converged)
+        np.testing.assert_array_equal(got.x[:, -1], plans[:, -1])  # pins, bit for bit
+        same = np.isclose(got.value, ref.value, rtol=1e-12)
+        diff = np.array(got.x - ref.x)
+        diff[..., 2] = np.asarray(eco.wrap(diff[..., 2]))  # either start's heading branch
+        assert np.abs(diff)[same].max() < 1e-6
+        assert np.all(got.num_steps <= cfg.maxiter)
+
+
+def test_refine_routes_large_lm_batches_through_the_queue(x64):
+    plans, hist, mask = _batch(133, seed=3)
+    big = eco.refine(plans, hist, mask)
+    small = [eco.refine(plans[i : i + 8], hist[i : i + 8], mask[i : i + 8]) for i in (0, 64, 128)]
+    for i, s in zip((0, 64, 128), small, strict=True):
+        np.testing.assert_allclose(big.objective[i : i + 8], s.objective, rtol=1e-9)
+        np.testing.assert_array_equal(big.status[i : i + 8], s.status)
+    # the queue path is the one that ran: the per-plan path reports the max over both starts
+    assert big.plan.shape == plans.shape
+
+
+def test_queue_gradients_match_the_per_plan_gradients(x64, monkeypatch):
+    """Implicit gradients through the lanes (their custom_jvp) equal those of the per-plan path
+    (``gauss_newton.solve``'s custom_root) on the same batch, w.r.t. the weights and the plans."""
+    plans, hist, mask = _batch(128)
+    c = jnp.asarray(np.random.default_rng(0).standard_normal(plans.shape))
+
+    def loss(log_w, p):
+        w = eco.Weights(*jnp.exp(log_w))
+        poses = eco.refine(p, hist, mask, weights=w).poses
+        return jnp.sum(poses[..., :2] * c[..., :2]) + jnp.sum(jnp.sin(poses[..., 2]) * c[..., 2])
+
+    lw = jnp.log(jnp.asarray([3.0, 8.0, 0.05]))
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))
+    g_w, g_p = grad(lw, plans)  # the lanes
+    monkeypatch.setattr(refine_module, "QUEUE_MIN_BATCH", 10**9)
+    jax.clear_caches()
+    g_w_ref, g_p_ref = jax.jit(jax.grad(loss, argnums=(0, 1)))(lw, plans)  # per-plan path
+    np.testing.assert_allclose(g_w, g_w_ref, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(g_p, g_p_ref, rtol=1e-6, atol=1e-9)
+    assert np.abs(np.asarray(g_p)).max() > 0.1  # not trivially zero
+
+
+def _lane_inputs(limit, seed=0, noise=0.05):
+    plans, hist, mask = _batch(limit, seed)
+    problems = _problems(plans, hist, mask)
+    b = plans.shape[0]
+    w = cost.Weights(*(jnp.full((b,), v) for v in (3.0, 8.0, 0.05)))
+    x = plans + noise * jax.random.normal(jax.random.key(seed), plans.shape)
+    return x, problems, w
+
+
+def test_linearize_matches_autodiff(x64):
+    """Value, gradient and Gauss-Newton bands by hand == cost.solver_objective, jax.grad and
+    gauss_newton's 2 J^T J (positions and headings decoupled, so H is block diagonal)."""
+    x, problems, w = _lane_inputs(64)
+    b, n = x.shape[0], x.shape[1]
+    lin = lm_lanes.linearize(jnp.transpose(x, (2, 1, 0)), lm_lanes.lane_problems(problems, w))
+    val = jax.vmap(cost.solver_objective)(x, problems, w)
+    grad = jax.vmap(jax.grad(cost.solver_objective))(x, problems, w)
+    np.testing.assert_allclose(lin.value, val, rtol=1e-12)
+    np.testing.assert_allclose(np.transpose(lin.grad, (2, 1, 0)), grad, rtol=1e-9, atol=1e-9)
+    fixed = jax.vmap(gauss_newton._fixed_hessian)(x, problems, w)
+    hess = jax.vmap(
+        lambda x, p, w, f: gauss_newton._linearize(x.ravel(), x.shape, p, w, "gauss_newton", f)[3]
+    )(x, problems, w, fixed)
+    hess = np.asarray(hess).reshape(b, n, 3, n, 3)
+    dense_p, dense_t = np.zeros((b, 2 * n, 2 * n)), np.zeros((b, n, n))
+    for k in range(lm_lanes.BANDWIDTH + 1):
+        for s in range(k, 2 * n):
+            dense_p[:, s, s - k] = dense_p[:, s - k, s] = lin.hess_p[k, s]
+    for k in range(3):
+        for s in range(k, n):
+            dense_t[:, s, s - k] = dense_t[:, s - k, s] = lin.hess_t[k, s]
+    scale = np.abs(hess).max()
+    np.testing.assert_allclose(
+        dense_p, hess[:, :, :2, :, :2].reshape(b, 2 * n, 2 * n), atol=1e-12 * scale
+    )
+    np.testing.assert_allclose(dense_t, hess[:, :, 2, :, 2], atol=1e-12 * scale)
+    assert np.abs(hess[:, :, :2, :, 2]).max() == 0.0  # no position-heading coupling
+    assert np.abs(dense_p[:, 0, 4:]).max() > 0  # the turn penalty is active somewhere
+
+
+def test_band_solve_is_a_cholesky_solve(x64):
+    rng = np.random.default_rng(0)
+    n, w, lanes = 10, 3, 5
+    dense = np.zeros((lanes, n, n))
+    for i in range(n):
+        for j in range(max(0, i - w), i + 1):
+            dense[:, i, j] = dense[:, j, i] = rng.standard_normal(lanes)
+    dense += 2 * n * np.eye(n)  # diagonally dominant: positive definite
+    rhs = rng.standard_normal((n, lanes))
+    bands = [[jnp.asarray(dense[:, i, i - k]) for i in range(n)] for k in range(w + 1)]
+    got = np.stack(lm_lanes.band_solve(bands, [jnp.asarray(r) for r in rhs]))
+    want = np.linalg.solve(dense, rhs.T[..., None])[..., 0].T
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    bad = [[-v for v in row] for row in bands]  # negative definite: NaN, never a silent answer
+    assert np.isnan(np.stack(lm_lanes.band_solve(bad, [jnp.asarray(r) for r in rhs]))).all()
+
+
+def test_lane_iterations_equal_gauss_newton_updates(x64):
+    """Ten lane iterations from the same start = ten gauss_newton.update calls, plan by plan,
+    including the damping, step counts and convergence flags, under several boundary settings."""
+    cfg = GaussNewtonConfig(multistart=False)
+    for boundary in (Boundary(), Boundary("first_waypoint", "pinned"), Boundary("history", "free")):
+        plans, hist, mask = _batch(48, seed=1)
+        problems = jax.vmap(make_problem, in_axes=(0, 0, 0, None))(plans, hist, mask, boundary)
+        b = plans.shape[0]
+        w = cost.Weights(*(jnp.full((b,), v) for v in (3.0, 8.0, 0.05)))
+        x0 = plans + 0.05 * jax.random.normal(jax.random.key(2), plans.shape)
+
+        def gn_run(x, p, w):
+            s = gauss_newton.init(x, p, w, cfg)
+            for _ in range(10):
+                x, s = gauss_newton.update(x, s, p, w, cfg)
+            return x, s
+
+        x_ref, s_ref = jax.jit(jax.vmap(gn_run))(x0, problems, w)
+        lp = lm_lanes.lane_problems(problems, w)
+        x = jnp.transpose(x0, (2, 1, 0))
+        state = lm_lanes.LaneState(
+            damping=jnp.full((b,), cfg.damping),
+            nu=jnp.full((b,), 2.0),
+            num_steps=jnp.zeros((b,), jnp.int32),
+            converged=jnp.zeros((b,), bool),
+        )
+        step = jax.jit(lambda x, s: lm_lanes.update(x, s, lp, cfg))
+        for _ in range(10):
+            x, state, info = step(x, state)
+        np.testing.assert_allclose(np.transpose(x, (2, 1, 0)), x_ref, atol=1e-9)
+        np.testing.assert_allclose(info.value, s_ref.value, rtol=1e-10, atol=1e-14)
+        np.testing.assert_array_equal(state.num_steps, s_ref.num_steps)
+        np.testing.assert_array_equal(state.converged, s_ref.converged)
+        np.testing.assert_allclose(state.damping, s_ref.damping, rtol=1e-6)
+
+
+def test_relaxed_headings_match_the_per_plan_relaxed_start(x64):
+    x, problems, w = _lane_inputs(64, seed=4, noise=0.5)  # noisy headings: winding matters
+    got = lm_lanes.relaxed_headings(
+        jnp.transpose(x, (2, 1, 0)), lm_lanes.lane_problems(problems, w)
+    )
+    want = jax.vmap(gauss_newton.relaxed_start)(x, problems, w)[..., 2]
+    np.testing.assert_allclose(np.asarray(got).T, want, atol=1e-9)
