@@ -277,7 +277,7 @@ def _solve_batch(plans, history, history_mask, weights, boundary, config) -> Ref
         return _solve_one(*args, boundary=boundary, config=config)
 
     lm = isinstance(config, gauss_newton.GaussNewtonConfig)
-    lanes = lm and config.loop == "while" and config.hessian == "gauss_newton"
+    lanes = lm and config.loop == "while" and config.hessian in ("gauss_newton", "hybrid")
     if lanes and b >= QUEUE_MIN_BATCH:
         out = _solve_queue(ref, hist, mask, w, boundary=boundary, config=config)
     else:

@@ -11,6 +11,7 @@ import importlib
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import eco_jax as eco
 from eco_jax import cost
@@ -109,9 +110,10 @@ def test_linearize_matches_autodiff(x64):
     )(x, problems, w, fixed)
     hess = np.asarray(hess).reshape(b, n, 3, n, 3)
     dense_p, dense_t = np.zeros((b, 2 * n, 2 * n)), np.zeros((b, n, n))
+    bands = np.asarray(lin.hess_p)
     for k in range(lm_lanes.BANDWIDTH + 1):
         for s in range(k, 2 * n):
-            dense_p[:, s, s - k] = dense_p[:, s - k, s] = lin.hess_p[k, s]
+            dense_p[:, s, s - k] = dense_p[:, s - k, s] = bands[k, s]
     for k in range(3):
         for s in range(k, n):
             dense_t[:, s, s - k] = dense_t[:, s - k, s] = lin.hess_t[k, s]
@@ -141,10 +143,12 @@ def test_band_solve_is_a_cholesky_solve(x64):
     assert np.isnan(np.stack(lm_lanes.band_solve(bad, [jnp.asarray(r) for r in rhs]))).all()
 
 
-def test_lane_iterations_equal_gauss_newton_updates(x64):
+@pytest.mark.parametrize("hessian", ["gauss_newton", "hybrid"])
+def test_lane_iterations_equal_gauss_newton_updates(x64, hessian):
     """Ten lane iterations from the same start = ten gauss_newton.update calls, plan by plan,
-    including the damping, step counts and convergence flags, under several boundary settings."""
-    cfg = GaussNewtonConfig(multistart=False)
+    including the damping, step counts and convergence flags, under several boundary settings
+    (for the hybrid Hessian also the Newton-phase flags, which must switch on somewhere)."""
+    cfg = GaussNewtonConfig(multistart=False, hessian=hessian)
     for boundary in (Boundary(), Boundary("first_waypoint", "pinned"), Boundary("history", "free")):
         plans, hist, mask = _batch(48, seed=1)
         problems = jax.vmap(make_problem, in_axes=(0, 0, 0, None))(plans, hist, mask, boundary)
@@ -166,6 +170,7 @@ def test_lane_iterations_equal_gauss_newton_updates(x64):
             nu=jnp.full((b,), 2.0),
             num_steps=jnp.zeros((b,), jnp.int32),
             converged=jnp.zeros((b,), bool),
+            exact=jnp.zeros((b,), bool),
         )
         step = jax.jit(lambda x, s: lm_lanes.update(x, s, lp, cfg))
         for _ in range(10):
@@ -175,6 +180,9 @@ def test_lane_iterations_equal_gauss_newton_updates(x64):
         np.testing.assert_array_equal(state.num_steps, s_ref.num_steps)
         np.testing.assert_array_equal(state.converged, s_ref.converged)
         np.testing.assert_allclose(state.damping, s_ref.damping, rtol=1e-6)
+        np.testing.assert_array_equal(state.exact, s_ref.exact)
+        if hessian == "hybrid":
+            assert np.asarray(state.exact).any()
 
 
 def test_relaxed_headings_match_the_per_plan_relaxed_start(x64):

@@ -10,7 +10,9 @@ Notation
     g = 2 J^T r               the exact gradient of f (reverse mode)
     H = 2 J^T J               the Gauss-Newton Hessian (exact while the turn penalty is inactive;
                               ``hessian="exact"`` adds the turn penalty's curvature
-                              2 sum_i r_i Hess(r_i), analytic: the full Hessian of f)
+                              2 sum_i r_i Hess(r_i), analytic: the full Hessian of f;
+                              ``hessian="hybrid"``, the default, adds it after well-modelled
+                              steps only)
     step: (H + lam diag(H) + lam eps I) d = -g      Marquardt's scaled damping, Cholesky solve
     gain ratio rho = (f(x) - f(x + d)) / (-(g.d + d.H.d / 2))
     accept when rho > ``accept`` (then lam *= max(1/3, 1 - (2 rho - 1)^3), nu = 2),
@@ -55,6 +57,9 @@ from ..boundary import Problem, apply_pins
 from ..trajectory import triple_mask, wrap
 from ._result import SolverResult, default_tol
 
+HESSIANS = ("gauss_newton", "exact", "hybrid")
+HYBRID_RHO = 0.75  # hessian="hybrid": an accepted step with a gain ratio above this -> Newton
+
 
 @dataclasses.dataclass(frozen=True)
 class GaussNewtonConfig:
@@ -65,12 +70,21 @@ class GaussNewtonConfig:
         tol: stopping tolerance: converged when the l2 norm of the gradient of
             ``cost.solver_objective`` is <= tol (1 + f); None picks 1e-8 in float64 and 1e-4
             in float32 (float32 resolves the gradient to about eps * ||J|| ||r||).
-        damping: initial lam (relative to diag(H), dimensionless).
+        damping: initial lam (relative to diag(H), dimensionless). 1e-6: a plan whose turn
+            penalty is inactive is a linear least-squares problem, solved by the first step;
+            with 1e-3 every plan needed at least 4 iterations (each step only removed a factor
+            ~lam of the gradient). Mean iterations on 1,368 real-log plans: 7.86 -> 7.13.
         accept: minimum gain ratio rho for a step to be accepted.
         loop: "while" (stop when converged, or at `maxiter`) or "scan" (exactly `maxiter`
             iterations; converged members are frozen).
-        hessian: "gauss_newton" (2 J^T J, default: on 1,024 real-log plans median 5 / p95 24
-            iterations against 15 / 27 for "exact", same objectives) or "exact".
+        hessian: "hybrid" (default): Gauss-Newton 2 J^T J, plus the turn penalty's curvature
+            (Newton) for the step after an accepted step with gain ratio > ``HYBRID_RHO``, back
+            to Gauss-Newton after a rejected one. Stiff turns (all turn residuals active) make
+            Gauss-Newton converge linearly (||g|| halving per step for 20+ iterations); Newton
+            ends that phase. On 1,368 real-log plans, mean / max iterations 7.13 / 46
+            ("gauss_newton") -> 6.36 / 35 ("hybrid"), same objectives (99.93 % at or below
+            scipy L-BFGS-B). "gauss_newton" or "exact" (Newton throughout: median 15
+            iterations, its Hessian is indefinite far from the optimum) on request.
         multistart: also start from ``relaxed_start`` and keep the lower objective (``solve``
             runs both starts; the batch lanes ``lm_lanes.solve_batch`` run the second only
             where the relaxed headings differ from the plan's by > ``lm_lanes.RELAXED_GAP``).
@@ -79,10 +93,10 @@ class GaussNewtonConfig:
 
     maxiter: int = 50
     tol: float | None = None
-    damping: float = 1e-3
+    damping: float = 1e-6
     accept: float = 1e-4
     loop: str = "while"
-    hessian: str = "gauss_newton"
+    hessian: str = "hybrid"
     multistart: bool = True
     implicit_diff: bool = True
 
@@ -99,6 +113,7 @@ class GaussNewtonState(NamedTuple):
     nu: Float[Array, ""]  # Nielsen's rejection multiplier
     num_steps: Int[Array, ""]  # iterations taken (int32)
     converged: Bool[Array, ""]  # ||g|| <= tol (1 + f)
+    exact: Bool[Array, ""]  # hessian="hybrid": the next step adds the turn-penalty curvature
 
 
 def _small(grad, value, tol):
@@ -110,10 +125,8 @@ def _linearize(x: Float[Array, "n"], shape, problem, weights, hessian: str, fixe
     """r, f, g and H at flat x: f = ||r||^2, g = 2 J^T r (reverse mode through the residuals),
     H = `fixed` + 2 J_c^T J_c (Gauss-Newton) plus, for ``hessian="exact"``, the turn-penalty
     curvature 2 sum_i r_i Hess(r_i) (``_turn_curvature``; every other residual is linear)."""
-    if hessian not in ("gauss_newton", "exact"):
-        raise ValueError(
-            f"GaussNewtonConfig.hessian must be 'exact' or 'gauss_newton', got {hessian!r}"
-        )
+    if hessian not in HESSIANS:
+        raise ValueError(f"GaussNewtonConfig.hessian must be one of {HESSIANS}, got {hessian!r}")
     resid, vjp = jax.vjp(lambda v: cost.residuals(v.reshape(shape), problem, weights), x)
     (grad,) = vjp(2.0 * resid)
     jac_c = _turn_jacobian(x.reshape(shape), problem, weights)
@@ -223,6 +236,7 @@ def init(
         nu=jnp.asarray(2.0, x0.dtype),
         num_steps=jnp.asarray(0, jnp.int32),
         converged=_small(grad, value, tol),
+        exact=jnp.asarray(False),
     )
 
 
@@ -247,16 +261,20 @@ def update(
     """
     tol = default_tol(x.dtype) if config.tol is None else config.tol
     eps = jnp.finfo(x.dtype).eps
-    diag = jnp.diagonal(state.hess)
+    diag = jnp.diagonal(state.hess)  # the curvature term has a zero diagonal
     scale = diag + jnp.max(diag) * eps + eps
-    a = state.hess + jnp.diag(state.damping * scale)
+    hess = state.hess
+    if config.hessian == "hybrid":
+        curv = _turn_curvature(x, problem, weights)
+        hess = hess + jnp.where(state.exact, curv, jnp.zeros_like(curv))
+    a = hess + jnp.diag(state.damping * scale)
     chol = jnp.linalg.cholesky(a)
     d = jax.scipy.linalg.cho_solve((chol, True), -state.grad)
     xt = x.ravel() + d
     resid_t, value_t, grad_t, hess_t = _linearize(
         xt, x.shape, problem, weights, config.hessian, state.fixed
     )
-    pred = -(state.grad @ d + 0.5 * d @ (state.hess @ d))
+    pred = -(state.grad @ d + 0.5 * d @ (hess @ d))
     # f(x) - f(x + d) = -dr . (2 r + dr), dr = r(x + d) - r(x): free of the cancellation in
     # f(x) - f(x + d), so the gain ratio stays meaningful down to steps near round-off
     dr = resid_t - state.resid
@@ -277,6 +295,10 @@ def update(
     damping = jnp.clip(damping, eps, 1.0 / eps)
     nu = jnp.where(accept, 2.0, 2.0 * state.nu)
     frozen = state.converged
+    exact = state.exact
+    if config.hessian == "hybrid":  # Newton after a well-modelled step, Gauss-Newton after a miss
+        switched = jnp.where(accept & (rho > HYBRID_RHO), True, jnp.where(accept, exact, False))
+        exact = jnp.where(frozen, exact, switched)
 
     def pick(new, old):
         return jnp.where(accept, new, old)
@@ -291,6 +313,7 @@ def update(
         nu=jnp.where(frozen, state.nu, nu),
         num_steps=state.num_steps + jnp.where(frozen, 0, 1).astype(jnp.int32),
         converged=state.converged,
+        exact=exact,
     )
     # converged at working precision: neither f nor ||g|| can be reduced by a near-GN step
     limit = flat & ~grad_down

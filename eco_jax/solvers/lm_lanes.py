@@ -18,13 +18,19 @@ Notation (L lanes; z rows 0..M-1 = A anchored rows, then N plan rows j = 0..N-1)
                         so H_p is banded with lower bandwidth 5
     H_theta  = Q        the heading block; headings and positions never share a residual, so
                         H = diag(H_p, H_theta) and each block gets its own banded Cholesky
+    curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r) touches only the
+                        off-diagonal entries of H_p's blocks (j, j-1) and (j, j-2)
     damping  (H + lam diag(scale)) d = -g, scale = diag(H) + max(diag(H)) eps + eps (as the
              per-plan backend), predicted decrease -(g.d + d.H.d / 2) with
              d.H.d = -g.d - lam sum(scale d^2) (exact in exact arithmetic: A d = -g)
 
 The lane work queue (``solve_lanes``) keeps every lane busy: a lane whose job converged or hit
 ``maxiter`` writes its result and takes the next job. Its state is only (x, lam, nu, steps,
-converged): each trip re-linearises at x, so a refill is a copy of the job's start pose.
+converged, exact): each trip re-linearises at x, so a refill is a copy of the job's start pose.
+
+Measured (2-core CPU, N = 6, float64): about 2.5 us per lane-iteration at 128 lanes, against
+about 8 us per plan-iteration for vmap(gauss_newton.update). XLA's CPU fusion copies long
+elementwise chains into every consumer; ``_materialize`` stops that at the stage boundaries.
 """
 
 import functools
@@ -39,7 +45,7 @@ from .._types import Array, Bool, Float, Int
 from ..boundary import Problem
 from ..trajectory import triple_mask
 from ._result import SolverResult, default_tol
-from .gauss_newton import GaussNewtonConfig, start_score
+from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
 
 BANDWIDTH = 5  # lower bandwidth of H_p: rows j and j + 2 share a residual, 2 unknowns per row
 RELAXED_GAP = 0.5  # rad: a second start runs where max |wrap(relaxed - own heading)| exceeds it
@@ -120,6 +126,9 @@ class Linearization(NamedTuple):
         hess_p: (BANDWIDTH + 1, 2N, L) bands of H_p: hess_p[k, s] = H_p[s, s - k], s = 2 j + c;
             or None.
         hess_t: (3, N, L) bands of H_theta = Q: hess_t[k, j] = Q[j, j - k]; or None.
+        curv: (2, N, L) the turn penalty's curvature 2 sum_t r_t Hess(r_t) (``_add_curvature``):
+            q_{r-1} + q_{r-2} on block (j, j - 1) and q_{r-2} on block (j, j - 2), times the
+            rotation W^T = [[0, -1], [1, 0]] and -W^T; or None.
     """
 
     resid: Float[Array, "R L"]
@@ -127,6 +136,7 @@ class Linearization(NamedTuple):
     grad: Float[Array, "3 N L"]
     hess_p: Float[Array, "6 n L"] | None
     hess_t: Float[Array, "3 N L"] | None
+    curv: Float[Array, "2 N L"] | None = None
 
 
 @_lanewise
@@ -214,7 +224,13 @@ def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -
         inter(m2 * blk2(0, 0) + q2, m2 * blk2(1, 1) + q2),
         inter(jnp.zeros_like(q0), m2 * blk2(1, 0)),
     ]
-    return Linearization(resid, value, grad, jnp.stack(bands), jnp.stack([q0, q1, q2]))
+    # exact Hessian: 2 r_t Hess(r_t), Hess(c_t) = W on z rows (t, t+1) and (t+1, t+2), -W on
+    # (t, t+2) (``gauss_newton._turn_curvature``); q_t = 2 r_t sqrt(w_c) sign(c_t) 1_t
+    qt = 2.0 * r_c * sgn
+    curv = jnp.stack(
+        [m1 * (_pad(qt, 1, 1) + _pad(qt, 2, 0))[n_anchor:], m2 * _pad(qt, 2, 0)[n_anchor:]]
+    )
+    return Linearization(resid, value, grad, jnp.stack(bands), jnp.stack([q0, q1, q2]), curv)
 
 
 def band_solve(bands: list, rhs: list) -> list:
@@ -278,6 +294,7 @@ class LaneState(NamedTuple):
     nu: Float[Array, "L"]  # Nielsen's rejection multiplier
     num_steps: Int[Array, "L"]
     converged: Bool[Array, "L"]
+    exact: Bool[Array, "L"] | None = None  # hessian="hybrid": the next step uses the exact Hessian
 
 
 class StepInfo(NamedTuple):
@@ -295,8 +312,8 @@ def update(
 
     A lane already converged (flag set, or its gradient test met at x) is returned unchanged.
     """
-    if config.hessian != "gauss_newton":
-        raise ValueError("lm_lanes supports GaussNewtonConfig.hessian='gauss_newton' only")
+    if config.hessian not in ("gauss_newton", "hybrid"):
+        raise ValueError("lm_lanes supports GaussNewtonConfig.hessian 'gauss_newton' or 'hybrid'")
     dtype = x.dtype
     tol = default_tol(dtype) if config.tol is None else config.tol
     eps = jnp.finfo(dtype).eps
@@ -317,7 +334,15 @@ def update(
         def rows(a):
             return [a[i] for i in range(a.shape[0])]
 
-        d_p = band_solve([rows(hp[0] + lam * scale_p)] + [rows(v) for v in hp[1:]], rows(-gp))
+        bands = [rows(hp[0] + lam * scale_p)] + [rows(v) for v in hp[1:]]
+        if config.hessian == "hybrid":  # the curvature where the lane is in its Newton phase
+            c1, c2 = (jnp.where(state.exact, v, 0.0) for v in lin.curv)
+            for j in range(n):
+                bands[1][2 * j] = bands[1][2 * j] - c1[j]
+                bands[3][2 * j + 1] = bands[3][2 * j + 1] + c1[j]
+                bands[3][2 * j] = bands[3][2 * j] + c2[j]
+                bands[5][2 * j + 1] = bands[5][2 * j + 1] - c2[j]
+        d_p = band_solve(bands, rows(-gp))
         d_t = band_solve([rows(ht[0] + lam * scale_t)] + [rows(v) for v in ht[1:]], rows(-gt))
         return jnp.stack(d_p), jnp.stack(d_t)
 
@@ -348,11 +373,16 @@ def update(
     value = jnp.where(accept, trial.value, lin.value)
     gnorm_new = jnp.where(accept, gnorm_t, gnorm)
     converged = frozen | (gnorm_new <= tol * (1.0 + value)) | (flat & ~grad_down)
+    exact = state.exact
+    if config.hessian == "hybrid":  # Newton after a well-modelled step, Gauss-Newton after a miss
+        switched = jnp.where(accept & (rho > HYBRID_RHO), True, jnp.where(accept, exact, False))
+        exact = jnp.where(frozen, exact, switched)
     new = LaneState(
         damping=jnp.where(frozen, lam, damping),
         nu=jnp.where(frozen, state.nu, nu),
         num_steps=state.num_steps + jnp.where(frozen, 0, 1).astype(jnp.int32),
         converged=converged,
+        exact=exact,
     )
     return jnp.where(accept, xt, x), new, StepInfo(value, gnorm_new)
 
@@ -406,6 +436,7 @@ def solve_lanes(
             nu=jnp.full((k,), 2.0, dtype),
             num_steps=jnp.zeros((k,), jnp.int32),
             converged=jnp.zeros((k,), bool),
+            exact=jnp.zeros((k,), bool),
         )
 
     out = LaneResult(
@@ -524,7 +555,7 @@ def solve_batch(
         x0: (B, N, 3) initial plans (the policies' plans).
         problems: batched ECO problems (leading dim B on every leaf).
         weights: ECO weights, each leaf (B,).
-        config: LM settings (``hessian`` must be "gauss_newton").
+        config: LM settings (``hessian`` "hybrid" or "gauss_newton").
         lanes: jobs advanced together (default ``LANES``).
 
     Returns:
