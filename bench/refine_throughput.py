@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="CI smoke: B in {1, 256} (the per-plan and the queue path), N = 6, float64",
+        help="CI smoke: B in {1, 256}, N = 6, float64",
     )
     p.add_argument("--solver", default="lm", help="'lm' (default backend) or 'lbfgs'")
     p.add_argument("--sizes", type=int, nargs="*", default=[1, 64, 1024, 4096, 16384])
