@@ -145,44 +145,58 @@ def test_band_solve_is_a_cholesky_solve(x64):
 
 @pytest.mark.parametrize("hessian", ["gauss_newton", "hybrid"])
 def test_lane_iterations_equal_gauss_newton_updates(x64, hessian):
-    """Ten lane iterations from the same start = ten gauss_newton.update calls, plan by plan,
+    """k lane iterations from the same start = k gauss_newton.update calls, plan by plan,
     including the damping, step counts and convergence flags, under several boundary settings
     (for the hybrid Hessian also the Newton-phase flags, which must switch on somewhere)."""
     cfg = GaussNewtonConfig(multistart=False, hessian=hessian)
-    for boundary in (Boundary(), Boundary("first_waypoint", "pinned"), Boundary("history", "free")):
-        plans, hist, mask = _batch(48, seed=1)
-        problems = jax.vmap(make_problem, in_axes=(0, 0, 0, None))(plans, hist, mask, boundary)
-        b = plans.shape[0]
-        w = cost.Weights(*(jnp.full((b,), v) for v in (3.0, 8.0, 0.05)))
-        x0 = plans + 0.05 * jax.random.normal(jax.random.key(2), plans.shape)
+    plans, hist, mask = _batch(32, seed=1)
+    # the boundary settings are data (masks): one batch holds all three, one compilation each
+    problems = [
+        jax.vmap(make_problem, in_axes=(0, 0, 0, None))(plans, hist, mask, bnd)
+        for bnd in (Boundary(), Boundary("first_waypoint", "pinned"), Boundary("history", "free"))
+    ]
+    problems = jax.tree.map(lambda *a: jnp.concatenate(a), *problems)
+    plans = jnp.concatenate([plans] * 3)
+    b = plans.shape[0]
+    w = cost.Weights(*(jnp.full((b,), v) for v in (3.0, 8.0, 0.05)))
+    x0 = plans + 0.05 * jax.random.normal(jax.random.key(2), plans.shape)
 
-        def gn_run(x, p, w):
-            s = gauss_newton.init(x, p, w, cfg)
-            for _ in range(10):
-                x, s = gauss_newton.update(x, s, p, w, cfg)
-            return x, s
+    def gn_run(x, p, w, k):
+        s = gauss_newton.init(x, p, w, cfg)
+        return jax.lax.fori_loop(0, k, lambda _, c: gauss_newton.update(*c, p, w, cfg), (x, s))
 
-        x_ref, s_ref = jax.jit(jax.vmap(gn_run))(x0, problems, w)
-        lp = lm_lanes.lane_problems(problems, w)
-        x = jnp.transpose(x0, (2, 1, 0))
-        state = lm_lanes.LaneState(
-            damping=jnp.full((b,), cfg.damping),
-            nu=jnp.full((b,), 2.0),
-            num_steps=jnp.zeros((b,), jnp.int32),
-            converged=jnp.zeros((b,), bool),
-            exact=jnp.zeros((b,), bool),
-        )
-        step = jax.jit(lambda x, s: lm_lanes.update(x, s, lp, cfg))
-        for _ in range(10):
-            x, state, info = step(x, state)
+    gn_jit = jax.jit(jax.vmap(gn_run, in_axes=(0, 0, 0, None)))
+    lp = lm_lanes.lane_problems(problems, w)
+    state = lm_lanes.LaneState(
+        damping=jnp.full((b,), cfg.damping),
+        nu=jnp.full((b,), 2.0),
+        num_steps=jnp.zeros((b,), jnp.int32),
+        converged=jnp.zeros((b,), bool),
+        exact=jnp.zeros((b,), bool),
+    )
+
+    def lanes_run(x, state, k):
+        def body(_, c):
+            x, s, _ = lm_lanes.update(*c[:2], lp, cfg)
+            return x, s, c[2]
+
+        x, state, _ = jax.lax.fori_loop(0, k, body, (x, state, jnp.zeros(b)))
+        return x, state, lm_lanes.linearize(x, lp, hessian=False).value
+
+    lanes_jit = jax.jit(lanes_run)
+    for k in (4, 12):  # mid-solve (some lanes still iterating) and near the end
+        x_ref, s_ref = gn_jit(x0, problems, w, k)
+        x, s, value = lanes_jit(jnp.transpose(x0, (2, 1, 0)), state, k)
         np.testing.assert_allclose(np.transpose(x, (2, 1, 0)), x_ref, atol=1e-9)
-        np.testing.assert_allclose(info.value, s_ref.value, rtol=1e-10, atol=1e-14)
-        np.testing.assert_array_equal(state.num_steps, s_ref.num_steps)
-        np.testing.assert_array_equal(state.converged, s_ref.converged)
-        np.testing.assert_allclose(state.damping, s_ref.damping, rtol=1e-6)
-        np.testing.assert_array_equal(state.exact, s_ref.exact)
+        np.testing.assert_allclose(value, s_ref.value, rtol=1e-10, atol=1e-14)
+        np.testing.assert_array_equal(s.num_steps, s_ref.num_steps)
+        np.testing.assert_array_equal(s.converged, s_ref.converged)
+        np.testing.assert_allclose(s.damping, s_ref.damping, rtol=1e-6)
+        np.testing.assert_array_equal(s.exact, s_ref.exact)
+        if k == 4:
+            assert np.asarray(s.converged).any() and not np.asarray(s.converged).all()
         if hessian == "hybrid":
-            assert np.asarray(state.exact).any()
+            assert np.asarray(s.exact).any()
 
 
 def test_relaxed_headings_match_the_per_plan_relaxed_start(x64):
