@@ -42,7 +42,7 @@ from jax import lax
 
 from .. import cost
 from .._types import Array, Bool, Float, Int
-from ..boundary import Problem
+from ..boundary import Problem, apply_pins
 from ..trajectory import triple_mask
 from ._result import SolverResult, default_tol
 from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
@@ -139,6 +139,25 @@ class Linearization(NamedTuple):
     curv: Float[Array, "2 N L"] | None = None
 
 
+def _free_pairs(pinned):
+    """Rows j that are free, and those where rows (j, j - 1) / (j, j - 2) both are: (N, L)."""
+    free = ~pinned
+    return free, free & _pad(free, 1, 0)[:-1], free & _pad(free, 2, 0)[:-2]
+
+
+@_lanewise
+def heading_hessian(lp: LaneProblem) -> Float[Array, "3 N L"]:
+    """Q, the Hessian of S, D and the pins for one coordinate (= H_theta), as its bands
+    Q[j, j], Q[j, j - 1], Q[j, j - 2]; constant in x. Plan row j is z row r = A + j."""
+    n_anchor = lp.anchor.shape[1]
+    free, free1, free2 = _free_pairs(lp.pinned)
+    t2, t1, t0 = (_pad(lp.tri, s, 2 - s)[n_anchor:] for s in (2, 1, 0))  # tri[r - s]
+    q0 = jnp.where(free, 2.0 * lp.w_s * (t2 + 4.0 * t1 + t0) + 2.0 * lp.w_d, 1.0)
+    q1 = jnp.where(free1, -4.0 * lp.w_s * (t2 + t1), 0.0)
+    q2 = jnp.where(free2, 2.0 * lp.w_s * t2, 0.0)
+    return jnp.stack([q0, q1, q2])
+
+
 @_lanewise
 def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -> Linearization:
     """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H = 2 J^T J at x, by hand.
@@ -188,14 +207,9 @@ def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -
     if not hessian:
         return Linearization(resid, value, grad, None, None)
 
-    free = ~pinned
-    free1 = free & _pad(free, 1, 0)[:-1]  # rows j and j - 1 both free
-    free2 = free & _pad(free, 2, 0)[:-2]
-    # Q, the Hessian of S, D and the pins for one coordinate; plan row j is z row r = A + j
-    t2, t1, t0 = (_pad(lp.tri, s, 2 - s)[n_anchor:] for s in (2, 1, 0))  # tri[r - s]
-    q0 = jnp.where(free, 2.0 * lp.w_s * (t2 + 4.0 * t1 + t0) + 2.0 * lp.w_d, 1.0)
-    q1 = jnp.where(free1, -4.0 * lp.w_s * (t2 + t1), 0.0)
-    q2 = jnp.where(free2, 2.0 * lp.w_s * t2, 0.0)
+    free, free1, free2 = _free_pairs(pinned)
+    q = heading_hessian(lp)
+    q0, q1, q2 = q
 
     def at(u, s):  # u[:, r - s] for the plan rows r (zero outside)
         return _pad(u, s, 2 - s)[:, n_anchor:]
@@ -230,7 +244,7 @@ def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -
     curv = jnp.stack(
         [m1 * (_pad(qt, 1, 1) + _pad(qt, 2, 0))[n_anchor:], m2 * _pad(qt, 2, 0)[n_anchor:]]
     )
-    return Linearization(resid, value, grad, jnp.stack(bands), jnp.stack([q0, q1, q2]), curv)
+    return Linearization(resid, value, grad, jnp.stack(bands), q, curv)
 
 
 def band_solve(bands: list, rhs: list) -> list:
@@ -504,7 +518,7 @@ def relaxed_headings(x0: Float[Array, "3 N L"], lp: LaneProblem) -> Float[Array,
     d2 = lp.tri * (uz[2:] - 2.0 * uz[1:-1] + uz[:-2])
     g = 2.0 * lp.w_s * (_pad(d2, 2, 0) - 2.0 * _pad(d2, 1, 1) + _pad(d2, 0, 2))[n_anchor:]
     g = jnp.where(lp.pinned, 0.0, g)
-    q = linearize(x0, lp).hess_t
+    q = heading_hessian(lp)
     d = band_solve([[v[i] for i in range(n)] for v in q], [-g[i] for i in range(n)])
     up = uz[n_anchor:] + jnp.stack(d)
     ok = jnp.all(jnp.isfinite(up), axis=0)
@@ -591,14 +605,9 @@ def solve_batch(
     if config.implicit_diff:
         x = _implicit(x, problems, weights)
     return SolverResult(
-        x=apply_pins_batch(x, problems),
+        x=jax.vmap(apply_pins)(x, problems),
         value=out.value[best],
         grad_norm=out.grad_norm[best],
         num_steps=steps,
         converged=out.converged[best],
     )
-
-
-def apply_pins_batch(x: Float[Array, "B N 3"], problems: Problem) -> Float[Array, "B N 3"]:
-    """Pinned rows are the policy's rows bit for bit (``boundary.apply_pins`` over a batch)."""
-    return jnp.where(problems.pinned[..., None], problems.ref, x)
