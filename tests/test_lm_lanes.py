@@ -2,10 +2,12 @@
 
 References: ``gauss_newton`` (autodiff residual Jacobian, dense Cholesky) on real-log plans. The
 hand-written linearisation must equal autodiff's, one lane iteration must equal
-``gauss_newton.update``, and the queue must give the same answers (same iterations, scheduled
-differently, second starts skipped where they cannot win) and the same implicit gradients.
+``gauss_newton.update``, the heading solve must end at a minimum of the heading terms, the
+position-only iteration must equal the joint one, and the batch must give the same answers
+(headings solved apart, positions scheduled on the lanes) and the same implicit gradients.
 """
 
+import functools
 import importlib
 
 import jax
@@ -206,3 +208,74 @@ def test_relaxed_headings_match_the_per_plan_relaxed_start(x64):
     )
     want = jax.vmap(gauss_newton.relaxed_start)(x, problems, w)[..., 2]
     np.testing.assert_allclose(np.asarray(got).T, want, atol=1e-9)
+
+
+def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
+    """From noisy headings (and from the relaxed ones), every Newton step descends, and the end
+    point is a minimum of the whole objective over the headings: autodiff's gradient of
+    cost.solver_objective vanishes there and its heading block is positive definite. Running the
+    first step on all lanes or only through the narrow straggler loop gives the same answer."""
+    x, problems, w = _lane_inputs(64, seed=5, noise=0.5)
+    lp = lm_lanes.lane_problems(problems, w)
+    xt = jnp.transpose(x, (2, 1, 0))
+    starts = {"own": xt[2], "relaxed": lm_lanes.relaxed_headings(xt, lp)}
+    for name, theta0 in starts.items():
+        res = jax.jit(lm_lanes.solve_headings)(theta0, lp)
+        narrow = jax.jit(functools.partial(lm_lanes.solve_headings, first_on_all=False))
+        res2 = narrow(theta0, lp)
+        np.testing.assert_array_equal(res.theta, res2.theta)
+        np.testing.assert_array_equal(res.num_steps, res2.num_steps)
+        f0 = lm_lanes.heading_terms(theta0, lp)[1]
+        assert np.all(res.value <= f0 + 1e-12), name
+        assert res.converged.all(), name
+        assert np.asarray(res.num_steps).max() <= lm_lanes.HEADING_MAXITER
+        if name == "own":
+            assert np.asarray(res.num_steps).max() >= 2  # some plans change wrap branch
+        xs = x.at[..., 2].set(np.asarray(res.theta).T)
+        grad = jax.vmap(jax.grad(cost.solver_objective))(xs, problems, w)[..., 2]
+        scale = 1.0 + jax.vmap(cost.solver_objective)(xs, problems, w)
+        assert np.all(np.linalg.norm(grad, axis=1) <= 1e-8 * scale), name
+        hess = jax.vmap(jax.hessian(cost.solver_objective))(xs, problems, w)[:, :, 2, :, 2]
+        assert np.linalg.eigvalsh(hess).min() > 0, name
+        np.testing.assert_allclose(res.value, lm_lanes.heading_terms(res.theta, lp)[1], rtol=1e-12)
+
+
+@pytest.mark.parametrize("hessian", ["gauss_newton", "hybrid"])
+def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hessian):
+    """``update`` on the positions alone, with the heading objective as ``offset``, makes the
+    same iterations as the joint ``update`` (itself checked against gauss_newton.update) from
+    the same positions and the solved headings: splitting f changes nothing."""
+    cfg = GaussNewtonConfig(multistart=False, hessian=hessian)
+    x, problems, w = _lane_inputs(48, seed=6)
+    lp = lm_lanes.lane_problems(problems, w)
+    xt = jnp.transpose(x, (2, 1, 0))
+    head = lm_lanes.solve_headings(xt[2], lp)
+    xt = xt.at[2].set(head.theta)
+    lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
+    b = x.shape[0]
+    state = lm_lanes.LaneState(
+        damping=jnp.full((b,), cfg.damping),
+        nu=jnp.full((b,), 2.0),
+        num_steps=jnp.zeros((b,), jnp.int32),
+        converged=jnp.zeros((b,), bool),
+        exact=jnp.zeros((b,), bool),
+    )
+
+    @jax.jit
+    def run(x, lp, k):  # k traced: one compilation per layout
+        def body(_, c):
+            x, s, _ = lm_lanes.update(*c[:2], lp, cfg)
+            return x, s, c[2]
+
+        return jax.lax.fori_loop(0, k, body, (x, state, jnp.zeros(b)))[:2]
+
+    for k in (3, 10):
+        xj, sj = run(xt, lp, jnp.asarray(k))
+        xp, sp = run(xt[:2], lp_p, jnp.asarray(k))
+        np.testing.assert_allclose(xp, xj[:2], atol=1e-9)
+        np.testing.assert_allclose(xj[2], head.theta, atol=1e-9)  # headings stay put
+        np.testing.assert_array_equal(sp.num_steps, sj.num_steps)
+        np.testing.assert_array_equal(sp.converged, sj.converged)
+        np.testing.assert_allclose(sp.damping, sj.damping, rtol=1e-6)
+        if k == 3:
+            assert not np.asarray(sp.converged).all()

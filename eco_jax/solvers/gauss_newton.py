@@ -86,8 +86,8 @@ class GaussNewtonConfig:
             scipy L-BFGS-B). "gauss_newton" or "exact" (Newton throughout: median 15
             iterations, its Hessian is indefinite far from the optimum) on request.
         multistart: also start from ``relaxed_start`` and keep the lower objective (``solve``
-            runs both starts; the batch lanes ``lm_lanes.solve_batch`` run the second only
-            where the relaxed headings differ from the plan's by > ``lm_lanes.RELAXED_GAP``).
+            runs the whole problem from both starts; the batch lanes ``lm_lanes.solve_batch``
+            solve the headings apart and run only those from both starts).
         implicit_diff: differentiate the solution by the implicit function theorem.
     """
 

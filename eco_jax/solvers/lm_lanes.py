@@ -17,19 +17,28 @@ Notation (L lanes; z rows 0..M-1 = A anchored rows, then N plan rows j = 0..N-1)
                         Q (x) I_2 + 2 J_C^T J_C; a turn residual touches three consecutive rows,
                         so H_p is banded with lower bandwidth 5
     H_theta  = Q        the heading block; headings and positions never share a residual, so
-                        H = diag(H_p, H_theta) and each block gets its own banded Cholesky
+                        H = diag(H_p, H_theta) and f = f_p(positions) + f_theta(headings)
     curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r) touches only the
                         off-diagonal entries of H_p's blocks (j, j-1) and (j, j-2)
     damping  (H + lam diag(scale)) d = -g, scale = diag(H) + max(diag(H)) eps + eps (as the
              per-plan backend), predicted decrease -(g.d + d.H.d / 2) with
              d.H.d = -g.d - lam sum(scale d^2) (exact in exact arithmetic: A d = -g)
 
+Because f splits, ``solve_batch`` solves the two parts apart. The heading terms are a wrapped
+linear least-squares problem with the constant Hessian Q: ``solve_headings`` takes Newton steps
+with one factorisation of Q per plan (each step descends, and it is exact once the wrap branch
+stops changing: 1 step for 97 % of real-log plans), from the plan's headings and from the
+relaxed ones. Only the positions run Levenberg-Marquardt (``update`` with x = (2, N, L)), one
+job per plan; ``update`` still runs the joint (3, N, L) problem, the form the tests compare with
+``gauss_newton.update`` iterate by iterate.
+
 The lane work queue (``solve_lanes``) keeps every lane busy: a lane whose job converged or hit
 ``maxiter`` writes its result and takes the next job. Its state is only (x, lam, nu, steps,
 converged, exact): each trip re-linearises at x, so a refill is a copy of the job's start pose.
 
-Measured (2-core CPU, N = 6, float64): about 2.5 us per lane-iteration at 128 lanes, against
-about 8 us per plan-iteration for vmap(gauss_newton.update). XLA's CPU fusion copies long
+Measured (2-core CPU, N = 6, float64, B = 4096): about 1.7 us per position lane-iteration at
+128 lanes (2.5 us for the joint problem), against about 8 us per plan-iteration for
+vmap(gauss_newton.update); the headings about 1.5 us per plan. XLA's CPU fusion copies long
 elementwise chains into every consumer; ``_materialize`` stops that at the stage boundaries.
 """
 
@@ -48,7 +57,8 @@ from ._result import SolverResult, default_tol
 from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
 
 BANDWIDTH = 5  # lower bandwidth of H_p: rows j and j + 2 share a residual, 2 unknowns per row
-RELAXED_GAP = 0.5  # rad: a second start runs where max |wrap(relaxed - own heading)| exceeds it
+HEADING_MAXITER = 8  # Newton steps of the heading terms (real-log plans: 1 - 3)
+SPLIT = True
 LANES = 128  # measured on 2 cores, N = 6, B = 4096: 64 / 128 / 256 lanes
 
 
@@ -62,6 +72,8 @@ class LaneProblem(NamedTuple):
         tri: (M-2, L) 1.0 where the triple of z rows (t, t+1, t+2) exists, else 0.0.
         pinned: (N, L) bool, plan rows held at `ref`.
         w_s, w_c, w_d: (L,) ECO weights.
+        offset: (L,) the objective of the terms solved apart (the headings, when ``update``
+            runs on positions only), or None.
     """
 
     ref: Float[Array, "3 N L"]
@@ -72,6 +84,7 @@ class LaneProblem(NamedTuple):
     w_s: Float[Array, "L"]
     w_c: Float[Array, "L"]
     w_d: Float[Array, "L"]
+    offset: Float[Array, "L"] | None = None
 
 
 def lane_problems(problems: Problem, weights: cost.Weights) -> LaneProblem:
@@ -159,24 +172,48 @@ def heading_hessian(lp: LaneProblem) -> Float[Array, "3 N L"]:
 
 
 @_lanewise
-def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -> Linearization:
-    """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H = 2 J^T J at x, by hand.
-
-    Same residuals as ``cost.residuals`` (S, C, D and the pin penalty; see ``cost``); row t of
-    S and C touches z rows t, t+1, t+2, which is what the pads below spell out.
-    """
-    n_anchor, n = lp.anchor.shape[1], x.shape[1]
+def heading_terms(
+    theta: Float[Array, "N L"], lp: LaneProblem
+) -> tuple[Float[Array, "R L"], Float[Array, "L"], Float[Array, "N L"]]:
+    """The heading residuals (S's wrapped second differences, D's wrapped deviations, the pins),
+    their sum of squares f_theta and its gradient 2 J^T r; J^T J = Q / 2 (``heading_hessian``)."""
+    n_anchor = lp.anchor.shape[1]
     pinned = lp.pinned
-    xp = jnp.where(pinned, lp.ref, x)
-    z = jnp.concatenate([lp.anchor, xp], axis=1)  # (3, M, L)
+    ref = lp.ref[-1]
+    zt = jnp.concatenate([lp.anchor[-1], jnp.where(pinned, ref, theta)], axis=0)  # (M, L)
+    sws, swd = jnp.sqrt(lp.w_s), jnp.sqrt(lp.w_d)
+    r_s = (sws * lp.tri) * _wrap(zt[2:] - 2.0 * zt[1:-1] + zt[:-2])  # (M-2, L)
+    r_d = swd * jnp.where(pinned, 0.0, _wrap(theta - ref))
+    half = jnp.sqrt(jnp.asarray(0.5, theta.dtype))
+    r_p = half * jnp.where(pinned, theta - ref, 0.0)
+    resid = jnp.concatenate([r_s, r_d, r_p])
+    value = jnp.sum(resid**2, axis=0)
+    g_s = _pad(r_s, 2, 0) - 2.0 * _pad(r_s, 1, 1) + _pad(r_s, 0, 2)  # (M, L)
+    grad = 2.0 * (sws * g_s[n_anchor:] + swd * r_d)
+    return resid, value, jnp.where(pinned, 2.0 * half * r_p, grad)
+
+
+@_lanewise
+def linearize_positions(
+    p: Float[Array, "2 N L"], lp: LaneProblem, hessian: bool = True
+) -> Linearization:
+    """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H_p = 2 J^T J of the position
+    terms (S's position rows, C, D's position rows, the pins) at positions p, by hand.
+
+    Row t of S and C touches z rows t, t+1, t+2, which is what the pads below spell out. `lp`
+    may hold 3 coordinates (x, y, theta) or only the 2 positions: its first two are read.
+    """
+    n_anchor, n = lp.anchor.shape[1], p.shape[1]
+    pinned = lp.pinned
+    ref = lp.ref[:2]
+    xp = jnp.where(pinned, ref, p)
+    z = jnp.concatenate([lp.anchor[:2], xp], axis=1)  # (2, M, L)
     sws, swc, swd = jnp.sqrt(lp.w_s), jnp.sqrt(lp.w_c), jnp.sqrt(lp.w_d)
 
-    d2 = z[:, 2:] - 2.0 * z[:, 1:-1] + z[:, :-2]
-    d2 = jnp.concatenate([d2[:2], _wrap(d2[2:])], axis=0)
-    r_s = (sws * lp.tri) * d2  # (3, M-2, L)
+    r_s = (sws * lp.tri) * (z[:, 2:] - 2.0 * z[:, 1:-1] + z[:, :-2])  # (2, M-2, L)
 
-    a = z[:2, 1:-1] - z[:2, :-2]
-    b = z[:2, 2:] - z[:2, 1:-1]
+    a = z[:, 1:-1] - z[:, :-2]
+    b = z[:, 2:] - z[:, 1:-1]
     cross = a[0] * b[1] - a[1] * b[0]
     excess = jnp.abs(cross) - cost.TURN_THRESHOLD
     long_a = a[0] ** 2 + a[1] ** 2 > cost.MIN_TURN_SEGMENT**2
@@ -184,32 +221,28 @@ def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -
     gate = (lp.tri > 0) & long_a & long_b & (excess > 0)
     r_c = jnp.where(gate, swc * excess, 0.0)  # (M-2, L)
 
-    dev = xp - lp.ref
-    dev = jnp.concatenate([dev[:2], _wrap(dev[2:])], axis=0)
-    r_d = swd * dev  # (3, N, L), zero on pinned rows
-    half = jnp.sqrt(jnp.asarray(0.5, x.dtype))
-    r_p = half * jnp.where(pinned, x - lp.ref, 0.0)
-    lanes = x.shape[-1]
+    r_d = swd * (xp - ref)  # (2, N, L), zero on pinned rows
+    half = jnp.sqrt(jnp.asarray(0.5, p.dtype))
+    r_p = half * jnp.where(pinned, p - ref, 0.0)
+    lanes = p.shape[-1]
     resid = jnp.concatenate(
         [r_s.reshape(-1, lanes), r_c, r_d.reshape(-1, lanes), r_p.reshape(-1, lanes)]
     )
     value = jnp.sum(resid**2, axis=0)
 
-    g_s = _pad(r_s, 2, 0) - 2.0 * _pad(r_s, 1, 1) + _pad(r_s, 0, 2)  # (3, M, L)
+    g_s = _pad(r_s, 2, 0) - 2.0 * _pad(r_s, 1, 1) + _pad(r_s, 0, 2)  # (2, M, L)
     sgn = jnp.where(gate, jnp.sign(cross), 0.0) * swc
     da = jnp.stack([b[1], -b[0]])  # dc/da
     db = jnp.stack([-a[1], a[0]])  # dc/db
     u0, u1, u2 = -sgn * da, sgn * (da - db), sgn * db  # dr_c[t]/dp at z rows t, t+1, t+2
     g_c = _pad(r_c * u0, 0, 2) + _pad(r_c * u1, 1, 1) + _pad(r_c * u2, 2, 0)  # (2, M, L)
-    g_c = jnp.concatenate([g_c, jnp.zeros_like(g_c[:1])], axis=0)
     grad = 2.0 * ((sws * g_s + g_c)[:, n_anchor:] + swd * r_d)
     grad = jnp.where(pinned, 2.0 * half * r_p, grad)
     if not hessian:
         return Linearization(resid, value, grad, None, None)
 
     free, free1, free2 = _free_pairs(pinned)
-    q = heading_hessian(lp)
-    q0, q1, q2 = q
+    q0, q1, q2 = heading_hessian(lp)
 
     def at(u, s):  # u[:, r - s] for the plan rows r (zero outside)
         return _pad(u, s, 2 - s)[:, n_anchor:]
@@ -229,7 +262,7 @@ def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -
     def inter(even, odd):  # (N, L) pair -> (2N, L), s = 2 j + c
         return jnp.stack([even, odd], axis=1).reshape((2 * n,) + even.shape[1:])
 
-    m0, m1, m2 = free.astype(x.dtype), free1.astype(x.dtype), free2.astype(x.dtype)
+    m0, m1, m2 = free.astype(p.dtype), free1.astype(p.dtype), free2.astype(p.dtype)
     bands = [
         inter(m0 * blk0(0, 0) + q0, m0 * blk0(1, 1) + q0),
         inter(m1 * blk1(0, 1), m0 * blk0(1, 0)),
@@ -244,22 +277,46 @@ def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -
     curv = jnp.stack(
         [m1 * (_pad(qt, 1, 1) + _pad(qt, 2, 0))[n_anchor:], m2 * _pad(qt, 2, 0)[n_anchor:]]
     )
-    return Linearization(resid, value, grad, jnp.stack(bands), q, curv)
+    return Linearization(resid, value, grad, jnp.stack(bands), None, curv)
 
 
-def band_solve(bands: list, rhs: list) -> list:
-    """Solve A d = rhs per lane for symmetric positive definite banded A (Cholesky, unrolled).
+@_lanewise
+def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -> Linearization:
+    """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H = 2 J^T J at x, by hand.
+
+    Same residuals as ``cost.residuals`` (S, C, D and the pin penalty; see ``cost``), as the
+    position terms (``linearize_positions``) and the heading terms (``heading_terms``), which
+    share no residual.
+    """
+    pos = linearize_positions(x[:2], lp, hessian)
+    r_t, f_t, g_t = heading_terms(x[2], lp)
+    return pos._replace(
+        resid=jnp.concatenate([pos.resid, r_t]),
+        value=pos.value + f_t,
+        grad=jnp.concatenate([pos.grad, g_t[None]]),
+        hess_t=heading_hessian(lp) if hessian else None,
+    )
+
+
+class BandFactor(NamedTuple):
+    """Banded Cholesky factor A = L L^T, per lane: low[i, j] = L[i, j] (i > j), inv[i] =
+    1 / L[i, i], each (L,)."""
+
+    low: dict
+    inv: list
+
+
+def band_factor(bands: list) -> BandFactor:
+    """Cholesky factor of a symmetric positive definite banded A per lane (unrolled).
 
     Args:
         bands: bands[k][i] = A[i, i - k], k = 0 .. w, each (L,) (entries with i - k < 0 are
             ignored).
-        rhs: n right-hand side rows (L,).
 
     Returns:
-        d as n rows (L,); NaN where A is not positive definite (the caller rejects non-finite
-        steps).
+        The factor; NaN where A is not positive definite (the caller rejects non-finite steps).
     """
-    w, n = len(bands) - 1, len(rhs)
+    w, n = len(bands) - 1, len(bands[0])
     low = {}
     inv = [None] * n
     for i in range(n):
@@ -271,19 +328,34 @@ def band_solve(bands: list, rhs: list) -> list:
                 inv[i] = lax.rsqrt(s)
             else:
                 low[i, j] = s * inv[j]
+    return BandFactor(low, inv)
+
+
+def band_substitute(factor: BandFactor, rhs: list) -> list:
+    """Solve L L^T d = rhs (the two triangular solves); rhs and d as n rows (L,)."""
+    low, inv = factor
+    n = len(rhs)
     y = [None] * n
     for i in range(n):
         s = rhs[i]
-        for k in range(max(0, i - w), i):
-            s = s - low[i, k] * y[k]
+        for k in range(i):
+            if (i, k) in low:
+                s = s - low[i, k] * y[k]
         y[i] = s * inv[i]
     d = [None] * n
     for i in reversed(range(n)):
         s = y[i]
-        for k in range(i + 1, min(n, i + w + 1)):
-            s = s - low[k, i] * d[k]
+        for k in range(i + 1, n):
+            if (k, i) in low:
+                s = s - low[k, i] * d[k]
         d[i] = s * inv[i]
     return d
+
+
+def band_solve(bands: list, rhs: list) -> list:
+    """Solve A d = rhs per lane for symmetric positive definite banded A (``band_factor`` then
+    ``band_substitute``); d as n rows (L,), NaN where A is not positive definite."""
+    return band_substitute(band_factor(bands), rhs)
 
 
 def _materialize(go, fn, *args):
@@ -320,31 +392,36 @@ class StepInfo(NamedTuple):
 
 @_lanewise
 def update(
-    x: Float[Array, "3 N L"], state: LaneState, lp: LaneProblem, config: GaussNewtonConfig
-) -> tuple[Float[Array, "3 N L"], LaneState, StepInfo]:
+    x: Float[Array, "C N L"], state: LaneState, lp: LaneProblem, config: GaussNewtonConfig
+) -> tuple[Float[Array, "C N L"], LaneState, StepInfo]:
     """One safeguarded LM iteration per lane (``gauss_newton.update``, batch last).
 
+    `x` holds the poses (C = 3), or only the positions (C = 2) when the headings are solved
+    apart (``solve_headings``); then ``lp.offset`` is the heading objective, added to f in the
+    stopping tests and in the returned value, so that both tests read as on the whole objective.
     A lane already converged (flag set, or its gradient test met at x) is returned unchanged.
     """
     if config.hessian not in ("gauss_newton", "hybrid"):
         raise ValueError("lm_lanes supports GaussNewtonConfig.hessian 'gauss_newton' or 'hybrid'")
+    joint = x.shape[0] == 3
     dtype = x.dtype
     tol = default_tol(dtype) if config.tol is None else config.tol
     eps = jnp.finfo(dtype).eps
     n = x.shape[1]
     go = state.num_steps[0] >= 0  # always true, unknown to the compiler (see _materialize)
-    lin = _materialize(go, linearize, x, lp)
+    lin = _materialize(go, linearize if joint else linearize_positions, x, lp)
+    offset = 0.0 if joint or lp.offset is None else lp.offset
     gnorm = jnp.sqrt(jnp.sum(lin.grad**2, axis=(0, 1)))
-    frozen = state.converged | (gnorm <= tol * (1.0 + lin.value))
+    frozen = state.converged | (gnorm <= tol * (1.0 + lin.value + offset))
 
     lam = state.damping
-    top = jnp.maximum(jnp.max(lin.hess_p[0], axis=0), jnp.max(lin.hess_t[0], axis=0))
-    scale_p = lin.hess_p[0] + top * eps + eps  # Marquardt's scaling, as gauss_newton.update
-    scale_t = lin.hess_t[0] + top * eps + eps
+    # Marquardt's scaling, as gauss_newton.update; diag(H_p) >= diag(Q) row by row (the turn
+    # part is a sum of squares, pinned rows are 1 in both), so H_p's maximum is H's
+    top = jnp.max(lin.hess_p[0], axis=0)
+    scale_p = lin.hess_p[0] + top * eps + eps
     g_p = jnp.transpose(lin.grad[:2], (1, 0, 2)).reshape((2 * n, lam.shape[0]))  # s = 2 j + c
-    g_t = lin.grad[2]
 
-    def solve(hp, gp, ht, gt):
+    def solve(hp, gp):
         def rows(a):
             return [a[i] for i in range(a.shape[0])]
 
@@ -356,24 +433,39 @@ def update(
                 bands[3][2 * j + 1] = bands[3][2 * j + 1] + c1[j]
                 bands[3][2 * j] = bands[3][2 * j] + c2[j]
                 bands[5][2 * j + 1] = bands[5][2 * j + 1] - c2[j]
-        d_p = band_solve(bands, rows(-gp))
-        d_t = band_solve([rows(ht[0] + lam * scale_t)] + [rows(v) for v in ht[1:]], rows(-gt))
-        return jnp.stack(d_p), jnp.stack(d_t)
+        return jnp.stack(band_solve(bands, rows(-gp)))
 
-    d_p, d_t = _materialize(go, solve, lin.hess_p, g_p, lin.hess_t, g_t)
-    gd = jnp.sum(g_p * d_p, axis=0) + jnp.sum(g_t * d_t, axis=0)
-    dsd = jnp.sum(scale_p * d_p**2, axis=0) + jnp.sum(scale_t * d_t**2, axis=0)
+    def solve_t(ht, gt):
+        def rows(a):
+            return [a[i] for i in range(a.shape[0])]
+
+        return jnp.stack(
+            band_solve([rows(ht[0] + lam * scale_t)] + [rows(v) for v in ht[1:]], rows(-gt))
+        )
+
+    d_p = _materialize(go, solve, lin.hess_p, g_p)
+    gd = jnp.sum(g_p * d_p, axis=0)
+    dsd = jnp.sum(scale_p * d_p**2, axis=0)
+    d = jnp.transpose(d_p.reshape((n, 2, -1)), (1, 0, 2))
+    if joint:
+        scale_t = lin.hess_t[0] + top * eps + eps
+        g_t = lin.grad[2]
+        d_t = _materialize(go, solve_t, lin.hess_t, g_t)
+        gd = gd + jnp.sum(g_t * d_t, axis=0)
+        dsd = dsd + jnp.sum(scale_t * d_t**2, axis=0)
+        d = jnp.concatenate([d, d_t[None]])
     pred = -0.5 * gd + 0.5 * lam * dsd  # -(g.d + d.H.d / 2) with d.H.d = -g.d - lam d.S.d
-    d = jnp.concatenate([jnp.transpose(d_p.reshape((n, 2, -1)), (1, 0, 2)), d_t[None]])
 
     xt = x + d
-    trial = _materialize(go, lambda v, p: linearize(v, p, hessian=False), xt, lp)
+    trial = _materialize(
+        go, lambda v, p: (linearize if joint else linearize_positions)(v, p, False), xt, lp
+    )
     dr = trial.resid - lin.resid
     actual = -jnp.sum(dr * (2.0 * lin.resid + dr), axis=0)  # f(x) - f(x + d), no cancellation
     finite = jnp.isfinite(trial.value) & jnp.isfinite(gd)
     ok = finite & (pred > 0)
     rho = jnp.where(ok, actual / jnp.where(ok, pred, 1.0), -1.0)
-    noise = 16.0 * eps * (1.0 + lin.value)
+    noise = 16.0 * eps * (1.0 + lin.value + offset)
     flat = finite & (pred <= noise) & (lam <= 1.0)
     gnorm_t = jnp.sqrt(jnp.sum(trial.grad**2, axis=(0, 1)))
     grad_down = gnorm_t < gnorm
@@ -384,7 +476,7 @@ def update(
     damping = jnp.clip(damping, eps, 1.0 / eps)
     nu = jnp.where(accept, 2.0, 2.0 * state.nu)
 
-    value = jnp.where(accept, trial.value, lin.value)
+    value = jnp.where(accept, trial.value, lin.value) + offset
     gnorm_new = jnp.where(accept, gnorm_t, gnorm)
     converged = frozen | (gnorm_new <= tol * (1.0 + value)) | (flat & ~grad_down)
     exact = state.exact
@@ -496,9 +588,16 @@ def solve_lanes(
 
 
 @_lanewise
-def relaxed_headings(x0: Float[Array, "3 N L"], lp: LaneProblem) -> Float[Array, "N L"]:
+def relaxed_headings(
+    x0: Float[Array, "3 N L"], lp: LaneProblem, factor: BandFactor | None = None
+) -> Float[Array, "N L"]:
     """``gauss_newton.relaxed_start``'s headings, batch last: the minimiser of the heading terms
     without the wrap, after unwrapping the heading path row by row (one banded solve with Q).
+
+    Args:
+        x0: (3, N, L) plans.
+        lp: lane problems.
+        factor: ``band_factor`` of Q (``heading_hessian``), computed here when None.
 
     Returns:
         (N, L) headings; the plan's own where the solve is not finite.
@@ -518,8 +617,9 @@ def relaxed_headings(x0: Float[Array, "3 N L"], lp: LaneProblem) -> Float[Array,
     d2 = lp.tri * (uz[2:] - 2.0 * uz[1:-1] + uz[:-2])
     g = 2.0 * lp.w_s * (_pad(d2, 2, 0) - 2.0 * _pad(d2, 1, 1) + _pad(d2, 0, 2))[n_anchor:]
     g = jnp.where(lp.pinned, 0.0, g)
-    q = heading_hessian(lp)
-    d = band_solve([[v[i] for i in range(n)] for v in q], [-g[i] for i in range(n)])
+    if factor is None:
+        factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
+    d = band_substitute(factor, [-g[i] for i in range(n)])
     up = uz[n_anchor:] + jnp.stack(d)
     ok = jnp.all(jnp.isfinite(up), axis=0)
     return jnp.where(ok, up, x0[2])
@@ -549,6 +649,88 @@ def _implicit_jvp(primals, tangents):
     return x, jax.vmap(one)(x, problems, weights, d_problems, d_weights)
 
 
+class HeadingResult(NamedTuple):
+    """Per-lane outcome of ``solve_headings``."""
+
+    theta: Float[Array, "N L"]
+    value: Float[Array, "L"]  # f_theta, the heading terms' objective
+    grad_norm: Float[Array, "L"]
+    num_steps: Int[Array, "L"]
+    converged: Bool[Array, "L"]
+
+
+@_lanewise
+def solve_headings(
+    theta: Float[Array, "N L"],
+    lp: LaneProblem,
+    factor: BandFactor | None = None,
+    tol: float | None = None,
+    maxiter: int = HEADING_MAXITER,
+    first_on_all: bool = True,
+) -> HeadingResult:
+    """Minimise the heading terms f_theta from `theta`: Newton steps with the constant Q.
+
+    Each residual is wrap(a_i . theta - c_i), and wrap(u)^2 = min_k (u - 2 pi k)^2, so f_theta
+    lies below the quadratic q_k of the current wrap branch k everywhere and equals it at theta.
+    The Newton step lands on q_k's minimiser, where f_theta <= q_k(new) <= q_k(theta) =
+    f_theta(theta): every step descends without a line search or damping, and where the branch
+    does not change the step is exact. A lane stops once its gradient test holds or a step does
+    not lower f_theta (converged only by the gradient test).
+
+    Args:
+        theta: (N, L) start headings.
+        lp: lane problems.
+        factor: ``band_factor`` of Q (``heading_hessian``), computed here when None.
+        tol: gradient test ||g|| <= tol (1 + f_theta); ``default_tol`` when None.
+        maxiter: Newton steps at most.
+        first_on_all: take the first step on all lanes at once (False where most lanes start
+            converged, as from ``relaxed_headings``).
+
+    Returns:
+        HeadingResult per lane.
+    """
+    n, lanes = theta.shape
+    tol = default_tol(theta.dtype) if tol is None else tol
+    if factor is None:
+        factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
+    _, f, g = heading_terms(theta, lp)
+
+    def gtest(f, g):
+        return jnp.sqrt(jnp.sum(g**2, axis=0)) <= tol * (1.0 + f)
+
+    def body(c, lp, factor):
+        th, f, g, steps, done = c
+        tn = th + jnp.stack(band_substitute(factor, [-g[i] for i in range(n)]))
+        _, fn, gn = heading_terms(tn, lp)
+        take = ~done & jnp.isfinite(fn) & (fn <= f)
+        th = jnp.where(take, tn, th)
+        f, g = jnp.where(take, fn, f), jnp.where(take, gn, g)
+        done = done | ~take | gtest(f, g)
+        return th, f, g, steps + take.astype(jnp.int32), done
+
+    # one step on every lane (it is the last for almost all of them), then the remaining lanes,
+    # at most `chunk` at a time, gathered into a narrow loop instead of running all lanes
+    zero = jnp.zeros(f.shape, jnp.int32)
+    carry = (theta, f, g, zero, gtest(f, g))
+    if first_on_all:
+        carry = body(carry, lp, factor)
+    chunk = max(1, lanes // 8)
+
+    def outer(c):
+        idx = jnp.argsort(c[4], stable=True)[:chunk]  # lanes not done first
+        sub_lp, sub_factor = _take(lp, idx), _take(factor, idx)
+        sub = lax.while_loop(
+            lambda s: jnp.any(~s[4]) & (jnp.max(s[3]) < maxiter),
+            lambda s: body(s, sub_lp, sub_factor),
+            _take(c, idx),
+        )
+        sub = sub[:4] + (jnp.ones_like(sub[4]),)  # every gathered lane is final
+        return jax.tree.map(lambda a, v: a.at[..., idx].set(v), c, sub)
+
+    th, f, g, steps, _ = lax.while_loop(lambda c: jnp.any(~c[4]), outer, carry)
+    return HeadingResult(th, f, jnp.sqrt(jnp.sum(g**2, axis=0)), steps, gtest(f, g))
+
+
 @_lanewise
 def solve_batch(
     x0: Float[Array, "B N 3"],
@@ -560,10 +742,12 @@ def solve_batch(
     """Minimise ``cost.solver_objective`` for every plan of a batch (results as
     ``vmap(gauss_newton.solve)``), on ``lanes`` batch-last lanes.
 
-    With ``config.multistart`` a plan also runs from its relaxed headings (a second job) where
-    they differ from its own by more than ``RELAXED_GAP`` (on 1,368 real-log plans the relaxed
-    start won only above 1.2 rad; 20 % of plans exceed 0.5 rad), and keeps the lower objective
-    (ties to a converged run, ``gauss_newton.start_score``).
+    The objective is f_p(positions) + f_theta(headings): no residual holds both. The headings
+    are solved first, by ``solve_headings`` from the plan's own headings and (with
+    ``config.multistart``) from its relaxed headings, keeping the lower f_theta (ties to a
+    converged run, ``gauss_newton.start_score``); the positions then run one LM job per plan on
+    the lanes (``solve_lanes``), with f_theta as the offset of their stopping tests. The per-plan
+    LM (``gauss_newton.solve``) runs both starts through the whole problem, the positions twice.
 
     Args:
         x0: (B, N, 3) initial plans (the policies' plans).
@@ -573,41 +757,34 @@ def solve_batch(
         lanes: jobs advanced together (default ``LANES``).
 
     Returns:
-        SolverResult with leading dim B; ``num_steps`` is the larger count of a plan's jobs.
-        Differentiable (implicit function theorem, forward and reverse mode) with respect to
-        `problems` and `weights` when ``config.implicit_diff``.
+        SolverResult with leading dim B; ``num_steps`` counts the position LM iterations;
+        ``converged`` needs both parts converged. Differentiable (implicit function theorem,
+        forward and reverse mode) with respect to `problems` and `weights` when
+        ``config.implicit_diff``.
     """
     sg = lax.stop_gradient
     b = x0.shape[0]
+    lanes = LANES if lanes is None else lanes
     lp = lane_problems(jax.tree.map(sg, problems), jax.tree.map(sg, weights))
     starts = jnp.transpose(sg(x0), (2, 1, 0))  # (3, N, B)
-    plan_of = jnp.arange(b)
-    n_jobs = jnp.asarray(b)
+    n = starts.shape[1]
+    tol = default_tol(starts.dtype) if config.tol is None else config.tol
+    factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
+    head = solve_headings(starts[2], lp, factor, tol)
     if config.multistart:
-        relaxed = relaxed_headings(starts, lp)
-        gap = jnp.max(jnp.abs(_wrap(relaxed - starts[2])), axis=0)
-        flag = gap > RELAXED_GAP
-        order = jnp.argsort(~flag, stable=True)  # flagged plans first
-        second = starts.at[2].set(relaxed)
-        plan_of = jnp.concatenate([plan_of, order])
-        starts = jnp.concatenate([starts, second[..., order]], axis=-1)
-        n_jobs = b + jnp.sum(flag)
-    out = solve_lanes(starts, plan_of, n_jobs, lp, config, LANES if lanes is None else lanes)
-    best = jnp.arange(b)
-    steps = out.num_steps[:b]
-    if config.multistart:
-        ran = jnp.arange(starts.shape[-1]) < n_jobs
-        score = jnp.where(ran, start_score(out.value, out.converged), jnp.inf)
-        two = b + jnp.argsort(order)  # job index of each plan's second start
-        best = jnp.where(score[two] < score[:b], two, best)
-        steps = jnp.maximum(steps, jnp.where(ran[two], out.num_steps[two], 0))
-    x = jnp.transpose(out.x[..., best], (2, 1, 0))
+        relaxed = relaxed_headings(starts, lp, factor)
+        other = solve_headings(relaxed, lp, factor, tol, first_on_all=False)
+        pick = start_score(other.value, other.converged) < start_score(head.value, head.converged)
+        head = jax.tree.map(lambda a, o: jnp.where(pick, o, a), head, other)
+    lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
+    out = solve_lanes(starts[:2], jnp.arange(b), jnp.asarray(b), lp_p, config, lanes)
+    x = jnp.transpose(jnp.concatenate([out.x, head.theta[None]]), (2, 1, 0))
     if config.implicit_diff:
         x = _implicit(x, problems, weights)
     return SolverResult(
         x=jax.vmap(apply_pins)(x, problems),
-        value=out.value[best],
-        grad_norm=out.grad_norm[best],
-        num_steps=steps,
-        converged=out.converged[best],
+        value=out.value,
+        grad_norm=jnp.sqrt(out.grad_norm**2 + head.grad_norm**2),
+        num_steps=out.num_steps,
+        converged=out.converged & head.converged,
     )
