@@ -269,6 +269,15 @@ def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hess
 
         return jax.lax.fori_loop(0, k, body, (x, state, jnp.zeros(b)))[:2]
 
+    @jax.jit
+    def run_carried(x, lp, k):  # the queue's form: the linearisation at x is carried
+        def body(_, c):
+            return lm_lanes.update_carried(c[0], c[1], lp, cfg, c[3])
+
+        lin = lm_lanes.Carried(*lm_lanes.linearize_positions(x, lp, hessian=False)[:3])
+        init = (x, state, lm_lanes.StepInfo(jnp.zeros(b), jnp.zeros(b)), lin)
+        return jax.lax.fori_loop(0, k, body, init)
+
     for k in (3, 10):
         xj, sj = run(xt, lp, jnp.asarray(k))
         xp, sp = run(xt[:2], lp_p, jnp.asarray(k))
@@ -279,3 +288,10 @@ def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hess
         np.testing.assert_allclose(sp.damping, sj.damping, rtol=1e-6)
         if k == 3:
             assert not np.asarray(sp.converged).all()
+        xc, sc, _, lin = run_carried(xt[:2], lp_p, jnp.asarray(k))
+        np.testing.assert_array_equal(xc, xp)  # the same arithmetic, bit for bit
+        np.testing.assert_array_equal(sc.num_steps, sp.num_steps)
+        np.testing.assert_array_equal(sc.damping, sp.damping)
+        want = lm_lanes.linearize_positions(xc, lp_p, hessian=False)
+        np.testing.assert_allclose(lin.value, want.value, rtol=1e-12)
+        np.testing.assert_allclose(lin.grad, want.grad, rtol=1e-9, atol=1e-12)

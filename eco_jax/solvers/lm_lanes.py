@@ -33,8 +33,9 @@ job per plan; ``update`` still runs the joint (3, N, L) problem, the form the te
 ``gauss_newton.update`` iterate by iterate.
 
 The lane work queue (``solve_lanes``) keeps every lane busy: a lane whose job converged or hit
-``maxiter`` writes its result and takes the next job. Its state is only (x, lam, nu, steps,
-converged, exact): each trip re-linearises at x, so a refill is a copy of the job's start pose.
+``maxiter`` writes its result and takes the next job. A lane carries (x, lam, nu, steps,
+converged, exact), its problem and the residuals and gradient at x (``update_carried``): an
+iteration forms the Hessian at x and evaluates the trial point, nothing else.
 
 Measured (2-core CPU, N = 6, float64, B = 4096): about 1.7 us per position lane-iteration at
 128 lanes (2.5 us for the joint problem), against about 8 us per plan-iteration for
@@ -390,6 +391,14 @@ class StepInfo(NamedTuple):
     grad_norm: Float[Array, "L"]
 
 
+class Carried(NamedTuple):
+    """The linearisation at a lane's x that ``update_carried`` keeps between iterations."""
+
+    resid: Float[Array, "R L"]
+    value: Float[Array, "L"]
+    grad: Float[Array, "C N L"]
+
+
 @_lanewise
 def update(
     x: Float[Array, "C N L"], state: LaneState, lp: LaneProblem, config: GaussNewtonConfig
@@ -401,6 +410,24 @@ def update(
     stopping tests and in the returned value, so that both tests read as on the whole objective.
     A lane already converged (flag set, or its gradient test met at x) is returned unchanged.
     """
+    return _iterate(x, state, lp, config, None)[:3]
+
+
+@_lanewise
+def update_carried(
+    x: Float[Array, "C N L"],
+    state: LaneState,
+    lp: LaneProblem,
+    config: GaussNewtonConfig,
+    carried: Carried,
+) -> tuple[Float[Array, "C N L"], LaneState, StepInfo, Carried]:
+    """``update`` given the residuals, value and gradient at x (``carried``, as from
+    ``linearize(x, lp, hessian=False)``): only the Hessian is formed at x, and the linearisation
+    at the returned x comes back (the trial point's where the step was taken)."""
+    return _iterate(x, state, lp, config, carried)
+
+
+def _iterate(x, state, lp, config, carried):
     if config.hessian not in ("gauss_newton", "hybrid"):
         raise ValueError("lm_lanes supports GaussNewtonConfig.hessian 'gauss_newton' or 'hybrid'")
     joint = x.shape[0] == 3
@@ -409,7 +436,14 @@ def update(
     eps = jnp.finfo(dtype).eps
     n = x.shape[1]
     go = state.num_steps[0] >= 0  # always true, unknown to the compiler (see _materialize)
-    lin = _materialize(go, linearize if joint else linearize_positions, x, lp)
+    lin_fn = linearize if joint else linearize_positions
+    if carried is None:
+        lin = _materialize(go, lin_fn, x, lp)
+    else:  # the Hessian alone (XLA drops the rest of the linearisation)
+        lin = _materialize(
+            go, lambda v, p: lin_fn(v, p)._replace(resid=None, value=None, grad=None), x, lp
+        )
+        lin = lin._replace(resid=carried.resid, value=carried.value, grad=carried.grad)
     offset = 0.0 if joint or lp.offset is None else lp.offset
     gnorm = jnp.sqrt(jnp.sum(lin.grad**2, axis=(0, 1)))
     frozen = state.converged | (gnorm <= tol * (1.0 + lin.value + offset))
@@ -457,9 +491,7 @@ def update(
     pred = -0.5 * gd + 0.5 * lam * dsd  # -(g.d + d.H.d / 2) with d.H.d = -g.d - lam d.S.d
 
     xt = x + d
-    trial = _materialize(
-        go, lambda v, p: (linearize if joint else linearize_positions)(v, p, False), xt, lp
-    )
+    trial = _materialize(go, lambda v, p: lin_fn(v, p, False), xt, lp)
     dr = trial.resid - lin.resid
     actual = -jnp.sum(dr * (2.0 * lin.resid + dr), axis=0)  # f(x) - f(x + d), no cancellation
     finite = jnp.isfinite(trial.value) & jnp.isfinite(gd)
@@ -490,18 +522,18 @@ def update(
         converged=converged,
         exact=exact,
     )
-    return jnp.where(accept, xt, x), new, StepInfo(value, gnorm_new)
+    kept = Carried(*(jnp.where(accept, t, c) for t, c in zip(trial[:3], lin[:3], strict=True)))
+    return jnp.where(accept, xt, x), new, StepInfo(value, gnorm_new), kept
 
 
 class LaneResult(NamedTuple):
     """Per-job outcome of ``solve_lanes`` (batch last)."""
 
-    x: Float[Array, "3 N J"]
+    x: Float[Array, "C N J"]
     value: Float[Array, "J"]
     grad_norm: Float[Array, "J"]
     num_steps: Int[Array, "J"]
     converged: Bool[Array, "J"]
-    trips: Int[Array, ""] = 0  # loop trips (lane-iterations / lanes: the queue's utilisation)
 
 
 def _take(tree, idx):
@@ -510,22 +542,21 @@ def _take(tree, idx):
 
 @_lanewise
 def solve_lanes(
-    starts: Float[Array, "3 N J"],
-    plan_of: Int[Array, "J"],
-    n_jobs: Int[Array, ""],
-    lp: LaneProblem,
-    config: GaussNewtonConfig,
-    lanes: int,
+    starts: Float[Array, "C N J"], lp: LaneProblem, config: GaussNewtonConfig, lanes: int
 ) -> LaneResult:
-    """Run LM job by job on `lanes` lanes: job j solves plan ``plan_of[j]`` from ``starts[..., j]``.
+    """Run LM job by job on `lanes` lanes: job j solves problem ``lp[..., j]`` from
+    ``starts[..., j]`` (C = 3 poses, or C = 2 positions with the headings solved apart).
 
-    Jobs ``>= n_jobs`` are never run (their result is their start, converged False, 0 steps).
+    A lane whose job converged or hit ``maxiter`` writes its result and takes the next job. A lane
+    carries its x, its ``LaneState``, its problem and the linearisation at x (``Carried``), so an
+    iteration forms only the Hessian at x; a refill gathers the job's problem, start and start
+    linearisation (formed for all jobs at once before the loop). Measured at B = 4096, N = 6:
+    the carried linearisation took 16.6 to 15.3 us per plan; packing the gathered leaves into one
+    array was slower (its transposes, or XLA fusing the gather into every consumer).
 
     Args:
-        starts: (3, N, J) start poses, batch last.
-        plan_of: (J,) the plan (column of `lp`) of each job.
-        n_jobs: how many jobs run (dynamic, <= J).
-        lp: (3, N, B)-style lane problems of the B plans.
+        starts: (C, N, J) start poses, batch last.
+        lp: lane problems of the J jobs.
         config: LM settings (``maxiter``, ``tol``, ``damping``, ``accept``).
         lanes: static lane count (<= J).
 
@@ -535,6 +566,10 @@ def solve_lanes(
     total = starts.shape[-1]
     dtype = starts.dtype
     lanes = max(1, min(lanes, total))
+    lin_fn = linearize if starts.shape[0] == 3 else linearize_positions
+    go = jnp.sum(lp.pinned) >= 0  # always true, unknown to the compiler (see _materialize)
+    lin0 = _materialize(go, lambda v, p: lin_fn(v, p, False), starts, lp)
+    jobs = (starts, lp, Carried(*lin0[:3]))
 
     def fresh(k):
         return LaneState(
@@ -553,16 +588,16 @@ def solve_lanes(
         converged=jnp.zeros((total,), bool),
     )
     lane_job = jnp.arange(lanes)
-    carry = (out, lane_job, starts[..., :lanes], fresh(lanes), jnp.asarray(lanes), jnp.asarray(0))
+    first = _take(jobs, lane_job)
+    carry = (out, lane_job, first, fresh(lanes), jnp.asarray(lanes))
 
     def cond(c):
-        return jnp.any(c[1] < n_jobs)
+        return jnp.any(c[1] < total)
 
     def body(c):
-        out, lane_job, x, state, nxt, trips = c
-        live = lane_job < n_jobs
-        prob = _take(lp, jnp.take(plan_of, lane_job, mode="clip"))
-        x, state, info = update(x, state, prob, config)
+        out, lane_job, (x, prob, lin), state, nxt = c
+        live = lane_job < total
+        x, state, info, lin = update_carried(x, state, prob, config, lin)
         fin = live & (state.converged | (state.num_steps >= config.maxiter))
         dest = jnp.where(fin, lane_job, total)
 
@@ -577,14 +612,15 @@ def solve_lanes(
             converged=put(out.converged, state.converged),
         )
         new_job = nxt + jnp.cumsum(fin) - 1
-        take = fin & (new_job < n_jobs)
+        take = fin & (new_job < total)
         lane_job = jnp.where(fin, jnp.where(take, new_job, total), lane_job)
-        x = jnp.where(take, jnp.take(starts, new_job, axis=-1, mode="clip"), x)
-        state = jax.tree.map(lambda f, s: jnp.where(take, f, s), fresh(lanes), state)
-        return out, lane_job, x, state, nxt + jnp.sum(fin), trips + 1
+        refill = _take(jobs, new_job)
+        keep = (x, prob, lin), state
+        new = refill, fresh(lanes)
+        (x, prob, lin), state = jax.tree.map(lambda n, k: jnp.where(take, n, k), new, keep)
+        return out, lane_job, (x, prob, lin), state, nxt + jnp.sum(fin)
 
-    out, *_, trips = lax.while_loop(cond, body, carry)
-    return out._replace(trips=trips)
+    return lax.while_loop(cond, body, carry)[0]
 
 
 @_lanewise
@@ -763,7 +799,6 @@ def solve_batch(
         ``config.implicit_diff``.
     """
     sg = lax.stop_gradient
-    b = x0.shape[0]
     lanes = LANES if lanes is None else lanes
     lp = lane_problems(jax.tree.map(sg, problems), jax.tree.map(sg, weights))
     starts = jnp.transpose(sg(x0), (2, 1, 0))  # (3, N, B)
@@ -777,7 +812,7 @@ def solve_batch(
         pick = start_score(other.value, other.converged) < start_score(head.value, head.converged)
         head = jax.tree.map(lambda a, o: jnp.where(pick, o, a), head, other)
     lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
-    out = solve_lanes(starts[:2], jnp.arange(b), jnp.asarray(b), lp_p, config, lanes)
+    out = solve_lanes(starts[:2], lp_p, config, lanes)
     x = jnp.transpose(jnp.concatenate([out.x, head.theta[None]]), (2, 1, 0))
     if config.implicit_diff:
         x = _implicit(x, problems, weights)
