@@ -7,7 +7,6 @@ position-only iteration must equal the joint one, and the batch must give the sa
 (headings solved apart, positions scheduled on the lanes) and the same implicit gradients.
 """
 
-import functools
 import importlib
 
 import jax
@@ -213,18 +212,13 @@ def test_relaxed_headings_match_the_per_plan_relaxed_start(x64):
 def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
     """From noisy headings (and from the relaxed ones), every Newton step descends, and the end
     point is a minimum of the whole objective over the headings: autodiff's gradient of
-    cost.solver_objective vanishes there and its heading block is positive definite. Running the
-    first step on all lanes or only through the narrow straggler loop gives the same answer."""
+    cost.solver_objective vanishes there and its heading block is positive definite."""
     x, problems, w = _lane_inputs(64, seed=5, noise=0.5)
     lp = lm_lanes.lane_problems(problems, w)
     xt = jnp.transpose(x, (2, 1, 0))
     starts = {"own": xt[2], "relaxed": lm_lanes.relaxed_headings(xt, lp)}
     for name, theta0 in starts.items():
         res = jax.jit(lm_lanes.solve_headings)(theta0, lp)
-        narrow = jax.jit(functools.partial(lm_lanes.solve_headings, first_on_all=False))
-        res2 = narrow(theta0, lp)
-        np.testing.assert_array_equal(res.theta, res2.theta)
-        np.testing.assert_array_equal(res.num_steps, res2.num_steps)
         f0 = lm_lanes.heading_terms(theta0, lp)[1]
         assert np.all(res.value <= f0 + 1e-12), name
         assert res.converged.all(), name

@@ -39,7 +39,7 @@ iteration forms the Hessian at x and evaluates the trial point, nothing else.
 
 Measured (2-core CPU, N = 6, float64, B = 4096): about 1.7 us per position lane-iteration at
 128 lanes (2.5 us for the joint problem), against about 8 us per plan-iteration for
-vmap(gauss_newton.update); the headings about 1.5 us per plan. XLA's CPU fusion copies long
+vmap(gauss_newton.update); the headings about 2 us per plan. XLA's CPU fusion copies long
 elementwise chains into every consumer; ``_materialize`` stops that at the stage boundaries.
 """
 
@@ -702,7 +702,6 @@ def solve_headings(
     factor: BandFactor | None = None,
     tol: float | None = None,
     maxiter: int = HEADING_MAXITER,
-    first_on_all: bool = True,
 ) -> HeadingResult:
     """Minimise the heading terms f_theta from `theta`: Newton steps with the constant Q.
 
@@ -719,13 +718,11 @@ def solve_headings(
         factor: ``band_factor`` of Q (``heading_hessian``), computed here when None.
         tol: gradient test ||g|| <= tol (1 + f_theta); ``default_tol`` when None.
         maxiter: Newton steps at most.
-        first_on_all: take the first step on all lanes at once (False where most lanes start
-            converged, as from ``relaxed_headings``).
 
     Returns:
         HeadingResult per lane.
     """
-    n, lanes = theta.shape
+    n = theta.shape[0]
     tol = default_tol(theta.dtype) if tol is None else tol
     if factor is None:
         factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
@@ -734,7 +731,7 @@ def solve_headings(
     def gtest(f, g):
         return jnp.sqrt(jnp.sum(g**2, axis=0)) <= tol * (1.0 + f)
 
-    def body(c, lp, factor):
+    def body(c):
         th, f, g, steps, done = c
         tn = th + jnp.stack(band_substitute(factor, [-g[i] for i in range(n)]))
         _, fn, gn = heading_terms(tn, lp)
@@ -744,26 +741,14 @@ def solve_headings(
         done = done | ~take | gtest(f, g)
         return th, f, g, steps + take.astype(jnp.int32), done
 
-    # one step on every lane (it is the last for almost all of them), then the remaining lanes,
-    # at most `chunk` at a time, gathered into a narrow loop instead of running all lanes
+    def cond(c):
+        return jnp.any(~c[4]) & (jnp.max(c[3]) < maxiter)
+
+    # all lanes advance together until the last is done: 1 step for almost every lane, 4 at
+    # most on 4,096 real-log plans (gathering the few late lanes into a narrow loop saved about
+    # 0.2 us per plan and cost 0.7 s of compile time at N = 8)
     zero = jnp.zeros(f.shape, jnp.int32)
-    carry = (theta, f, g, zero, gtest(f, g))
-    if first_on_all:
-        carry = body(carry, lp, factor)
-    chunk = max(1, lanes // 8)
-
-    def outer(c):
-        idx = jnp.argsort(c[4], stable=True)[:chunk]  # lanes not done first
-        sub_lp, sub_factor = _take(lp, idx), _take(factor, idx)
-        sub = lax.while_loop(
-            lambda s: jnp.any(~s[4]) & (jnp.max(s[3]) < maxiter),
-            lambda s: body(s, sub_lp, sub_factor),
-            _take(c, idx),
-        )
-        sub = sub[:4] + (jnp.ones_like(sub[4]),)  # every gathered lane is final
-        return jax.tree.map(lambda a, v: a.at[..., idx].set(v), c, sub)
-
-    th, f, g, steps, _ = lax.while_loop(lambda c: jnp.any(~c[4]), outer, carry)
+    th, f, g, steps, _ = lax.while_loop(cond, body, (theta, f, g, zero, gtest(f, g)))
     return HeadingResult(th, f, jnp.sqrt(jnp.sum(g**2, axis=0)), steps, gtest(f, g))
 
 
@@ -808,7 +793,7 @@ def solve_batch(
     head = solve_headings(starts[2], lp, factor, tol)
     if config.multistart:
         relaxed = relaxed_headings(starts, lp, factor)
-        other = solve_headings(relaxed, lp, factor, tol, first_on_all=False)
+        other = solve_headings(relaxed, lp, factor, tol)
         pick = start_score(other.value, other.converged) < start_score(head.value, head.converged)
         head = jax.tree.map(lambda a, o: jnp.where(pick, o, a), head, other)
     lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
