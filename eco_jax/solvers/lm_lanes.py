@@ -60,7 +60,9 @@ from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
 BANDWIDTH = 5  # lower bandwidth of H_p: rows j and j + 2 share a residual, 2 unknowns per row
 HEADING_MAXITER = 8  # Newton steps of the heading terms (real-log plans: 1 - 3)
 SPLIT = True
-LANES = 128  # measured on 2 cores, N = 6, B = 4096: 64 / 128 / 256 lanes
+# measured on 2 cores, N = 6, float64, B = 4096 (B = 16384): 96 / 128 / 192 / 256 lanes gave
+# 16.4 / 15.6 (17.5) / 15.2 (16.6) / 15.9 (16.4) us per plan
+LANES = 192
 
 
 class LaneProblem(NamedTuple):
