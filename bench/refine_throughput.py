@@ -10,7 +10,9 @@ plans/s, median / max iterations, scipy L-BFGS-B per-plan time (independent nump
 an analytic gradient, ``bench/_scipy_reference.py``, one plan at a time, OpenBLAS pinned to one
 thread; timed on the first ``--scipy-plans`` plans and extrapolated per plan), the ratio, and the
 objective agreement on those plans: the fraction with eco objective <= scipy's + rtol |scipy's|
-(rtol 1e-6 in float64, 1e-4 in float32, the float32 tolerance of the solvers).
+(rtol 1e-6 in float64, 1e-4 in float32, the float32 tolerance of the solvers). The B = 1 row is
+the closed-loop latency: one plan per call, the median of 3 passes over the first 20 plans after
+one warm-up pass, against the median scipy time of the same 20 plans.
 """
 
 import os
@@ -140,13 +142,15 @@ def main(argv=None) -> int:
             for b in args.sizes:
                 if b == 1:  # warm latency: one plan per call, the closed-loop use
                     res, comp, _ = time_refine(plans[:1], hist[:1], mask[:1], args.solver, dtype, 1)
-                    lat = []
-                    for i in range(min(20, k)):
-                        t0 = time.perf_counter()
-                        eco.refine(plans[i], hist[i], mask[i], solver=args.solver, dtype=dtype)
-                        lat.append(time.perf_counter() - t0)
+                    lat, m = [], min(20, k)
+                    for r in range(4):  # the first pass warms up; then 3 passes over m plans
+                        for i in range(m):
+                            t0 = time.perf_counter()
+                            eco.refine(plans[i], hist[i], mask[i], solver=args.solver, dtype=dtype)
+                            if r:
+                                lat.append(time.perf_counter() - t0)
                     warm = float(np.median(lat))
-                    ref_one = float(np.median(t_ref[: len(lat)]))
+                    ref_one = float(np.median(t_ref[:m]))
                     res = eco.refine(plans[:k], hist[:k], mask[:k], solver=args.solver, dtype=dtype)
                     agree = np.mean(res.objective <= j_ref + rtol * np.abs(j_ref))
                     print(
