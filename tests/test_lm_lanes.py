@@ -41,7 +41,7 @@ def test_queue_matches_the_per_plan_solve(x64):
     cfg = GaussNewtonConfig()
     per_plan = jax.jit(jax.vmap(gauss_newton.solve, in_axes=(0, 0, 0, None)), static_argnums=3)
     ref = per_plan(plans, problems, w, cfg)
-    for lanes in (7, lm_lanes.LANES):  # a lane count that does not divide the jobs, the default
+    for lanes in (7, None):  # a lane count that does not divide the jobs; the default (32 here)
         got = jax.jit(lm_lanes.solve_batch, static_argnums=(3, 4))(plans, problems, w, cfg, lanes)
         np.testing.assert_allclose(got.value, ref.value, rtol=1e-9, atol=1e-12)
         np.testing.assert_array_equal(got.converged, ref.converged)

@@ -60,9 +60,13 @@ from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
 BANDWIDTH = 5  # lower bandwidth of H_p: rows j and j + 2 share a residual, 2 unknowns per row
 HEADING_MAXITER = 8  # Newton steps of the heading terms (real-log plans: 1 - 3)
 SPLIT = True
-# measured on 2 cores, N = 6, float64, B = 4096 (B = 16384): 96 / 128 / 192 / 256 lanes gave
-# 16.4 / 15.6 (17.5) / 15.2 (16.6) / 15.9 (16.4) us per plan
+# lanes per batch: min(LANES, max(MIN_LANES, B // 16)). Fewer lanes drain faster at the end of a
+# small batch, more amortise each trip over more plans. Measured on 2 cores, N = 6, float64,
+# us per plan: B = 4096 (B = 16384): 96 / 128 / 192 / 256 lanes 16.4 / 15.6 (17.5) / 15.2 (16.6)
+# / 15.9 (16.4); B = 1024: 32 / 64 / 128 / 192 lanes 22.2 / 16.3-18.8 / 20.7 / 22.6; B = 256:
+# 16 / 32 / 64 lanes 30.3 / 25.6 / 29.7; B = 64: 16 / 32 / 64 lanes 44.4 / 39.3 / 58.7
 LANES = 192
+MIN_LANES = 32
 
 
 class LaneProblem(NamedTuple):
@@ -777,7 +781,7 @@ def solve_batch(
         problems: batched ECO problems (leading dim B on every leaf).
         weights: ECO weights, each leaf (B,).
         config: LM settings (``hessian`` "hybrid" or "gauss_newton").
-        lanes: jobs advanced together (default ``LANES``).
+        lanes: jobs advanced together (default min(LANES, max(MIN_LANES, B // 16))).
 
     Returns:
         SolverResult with leading dim B; ``num_steps`` counts the position LM iterations;
@@ -786,7 +790,7 @@ def solve_batch(
         ``config.implicit_diff``.
     """
     sg = lax.stop_gradient
-    lanes = LANES if lanes is None else lanes
+    lanes = min(LANES, max(MIN_LANES, x0.shape[0] // 16)) if lanes is None else lanes
     lp = lane_problems(jax.tree.map(sg, problems), jax.tree.map(sg, weights))
     starts = jnp.transpose(sg(x0), (2, 1, 0))  # (3, N, B)
     n = starts.shape[1]
