@@ -37,9 +37,10 @@ The lane work queue (``solve_lanes``) keeps every lane busy: a lane whose job co
 converged, exact), its problem and the residuals and gradient at x (``update_carried``): an
 iteration forms the Hessian at x and evaluates the trial point, nothing else.
 
-Measured (2-core CPU, N = 6, float64, B = 4096): about 1.7 us per position lane-iteration at
-128 lanes (2.5 us for the joint problem), against about 8 us per plan-iteration for
-vmap(gauss_newton.update); the headings about 2 us per plan. XLA's CPU fusion copies long
+Measured (2-core CPU, N = 6, float64, B = 4096): about 1.3 us per position lane-iteration with
+the carried linearisation (1.7 us re-linearising at x; 2.5 us for the joint problem), against
+about 8 us per plan-iteration for vmap(gauss_newton.update); the headings about 2 us per plan;
+15.6 us per plan in all through ``eco.refine`` (bench/RESULTS.md). XLA's CPU fusion copies long
 elementwise chains into every consumer; ``_materialize`` stops that at the stage boundaries.
 """
 
