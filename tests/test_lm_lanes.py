@@ -219,6 +219,10 @@ def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
     starts = {"own": xt[2], "relaxed": lm_lanes.relaxed_headings(xt, lp)}
     for name, theta0 in starts.items():
         res = jax.jit(lm_lanes.solve_headings)(theta0, lp)
+        # a tolerance below round-off: the working-precision stop still ends converged
+        tight = jax.jit(lambda t, p: lm_lanes.solve_headings(t, p, tol=1e-15))(theta0, lp)
+        assert tight.converged.all(), name
+        np.testing.assert_allclose(tight.value, res.value, rtol=1e-12)
         f0 = lm_lanes.heading_terms(theta0, lp)[1]
         assert np.all(res.value <= f0 + 1e-12), name
         assert res.converged.all(), name

@@ -435,6 +435,7 @@ def update_carried(
 
 
 def _iterate(x, state, lp, config, carried):
+    """``update`` / ``update_carried``: `carried` is None (linearise at x) or a ``Carried``."""
     if config.hessian not in ("gauss_newton", "hybrid"):
         raise ValueError("lm_lanes supports GaussNewtonConfig.hessian 'gauss_newton' or 'hybrid'")
     joint = x.shape[0] == 3
@@ -716,8 +717,9 @@ def solve_headings(
     lies below the quadratic q_k of the current wrap branch k everywhere and equals it at theta.
     The Newton step lands on q_k's minimiser, where f_theta <= q_k(new) <= q_k(theta) =
     f_theta(theta): every step descends without a line search or damping, and where the branch
-    does not change the step is exact. A lane stops once its gradient test holds or a step does
-    not lower f_theta (converged only by the gradient test).
+    does not change the step is exact. A lane stops, converged, once its gradient test holds or
+    the decrease a step predicts is below the round-off of f_theta (as the LM's working-precision
+    stop); it stops unconverged where a step does not lower f_theta.
 
     Args:
         theta: (N, L) start headings.
@@ -735,18 +737,26 @@ def solve_headings(
         factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
     _, f, g = heading_terms(theta, lp)
 
+    eps = jnp.finfo(theta.dtype).eps
+
     def gtest(f, g):
         return jnp.sqrt(jnp.sum(g**2, axis=0)) <= tol * (1.0 + f)
 
     def body(c):
-        th, f, g, steps, done = c
-        tn = th + jnp.stack(band_substitute(factor, [-g[i] for i in range(n)]))
+        th, f, g, steps, done, conv = c
+        d = jnp.stack(band_substitute(factor, [-g[i] for i in range(n)]))
+        tn = th + d
+        # working precision, as the LM's stop: the decrease the step can bring, g Q^-1 g / 2,
+        # is below the round-off of f, so f cannot resolve any further progress
+        flat = -0.5 * jnp.sum(g * d, axis=0) <= 16.0 * eps * (1.0 + f)
         _, fn, gn = heading_terms(tn, lp)
         take = ~done & jnp.isfinite(fn) & (fn <= f)
         th = jnp.where(take, tn, th)
         f, g = jnp.where(take, fn, f), jnp.where(take, gn, g)
-        done = done | ~take | gtest(f, g)
-        return th, f, g, steps + take.astype(jnp.int32), done
+        now = gtest(f, g) | (flat & jnp.isfinite(fn))
+        conv = conv | (~done & now)
+        done = done | ~take | now
+        return th, f, g, steps + take.astype(jnp.int32), done, conv
 
     def cond(c):
         return jnp.any(~c[4]) & (jnp.max(c[3]) < maxiter)
@@ -755,8 +765,9 @@ def solve_headings(
     # most on 4,096 real-log plans (gathering the few late lanes into a narrow loop saved about
     # 0.2 us per plan and cost 0.7 s of compile time at N = 8)
     zero = jnp.zeros(f.shape, jnp.int32)
-    th, f, g, steps, _ = lax.while_loop(cond, body, (theta, f, g, zero, gtest(f, g)))
-    return HeadingResult(th, f, jnp.sqrt(jnp.sum(g**2, axis=0)), steps, gtest(f, g))
+    start = gtest(f, g)
+    th, f, g, steps, _, conv = lax.while_loop(cond, body, (theta, f, g, zero, start, start))
+    return HeadingResult(th, f, jnp.sqrt(jnp.sum(g**2, axis=0)), steps, conv | gtest(f, g))
 
 
 @_lanewise
