@@ -217,10 +217,13 @@ def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
     lp = lm_lanes.lane_problems(problems, w)
     xt = jnp.transpose(x, (2, 1, 0))
     starts = {"own": xt[2], "relaxed": lm_lanes.relaxed_headings(xt, lp)}
+    solve = jax.jit(lm_lanes.solve_headings, static_argnames="tol")
+    grad = jax.jit(jax.vmap(jax.grad(cost.solver_objective)))
+    hessian = jax.jit(jax.vmap(jax.hessian(cost.solver_objective)))
     for name, theta0 in starts.items():
-        res = jax.jit(lm_lanes.solve_headings)(theta0, lp)
+        res = solve(theta0, lp)
         # a tolerance below round-off: the working-precision stop still ends converged
-        tight = jax.jit(lambda t, p: lm_lanes.solve_headings(t, p, tol=1e-15))(theta0, lp)
+        tight = solve(theta0, lp, tol=1e-15)
         assert tight.converged.all(), name
         np.testing.assert_allclose(tight.value, res.value, rtol=1e-12)
         f0 = lm_lanes.heading_terms(theta0, lp)[1]
@@ -230,11 +233,10 @@ def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
         if name == "own":
             assert np.asarray(res.num_steps).max() >= 2  # some plans change wrap branch
         xs = x.at[..., 2].set(np.asarray(res.theta).T)
-        grad = jax.vmap(jax.grad(cost.solver_objective))(xs, problems, w)[..., 2]
+        g = grad(xs, problems, w)[..., 2]
         scale = 1.0 + jax.vmap(cost.solver_objective)(xs, problems, w)
-        assert np.all(np.linalg.norm(grad, axis=1) <= 1e-8 * scale), name
-        hess = jax.vmap(jax.hessian(cost.solver_objective))(xs, problems, w)[:, :, 2, :, 2]
-        assert np.linalg.eigvalsh(hess).min() > 0, name
+        assert np.all(np.linalg.norm(g, axis=1) <= 1e-8 * scale), name
+        assert np.linalg.eigvalsh(hessian(xs, problems, w)[:, :, 2, :, 2]).min() > 0, name
         np.testing.assert_allclose(res.value, lm_lanes.heading_terms(res.theta, lp)[1], rtol=1e-12)
 
 
