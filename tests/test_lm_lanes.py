@@ -95,6 +95,17 @@ def _lane_inputs(limit, seed=0, noise=0.05):
     return x, problems, w
 
 
+def _fresh_state(b, cfg):
+    """The LM state of b lanes before their first iteration."""
+    return lm_lanes.LaneState(
+        damping=jnp.full((b,), cfg.damping),
+        nu=jnp.full((b,), 2.0),
+        num_steps=jnp.zeros((b,), jnp.int32),
+        converged=jnp.zeros((b,), bool),
+        exact=jnp.zeros((b,), bool),
+    )
+
+
 def test_linearize_matches_autodiff(x64):
     """Value, gradient and Gauss-Newton bands by hand == cost.solver_objective, jax.grad and
     gauss_newton's 2 J^T J (positions and headings decoupled, so H is block diagonal)."""
@@ -168,13 +179,7 @@ def test_lane_iterations_equal_gauss_newton_updates(x64, hessian):
 
     gn_jit = jax.jit(jax.vmap(gn_run, in_axes=(0, 0, 0, None)))
     lp = lm_lanes.lane_problems(problems, w)
-    state = lm_lanes.LaneState(
-        damping=jnp.full((b,), cfg.damping),
-        nu=jnp.full((b,), 2.0),
-        num_steps=jnp.zeros((b,), jnp.int32),
-        converged=jnp.zeros((b,), bool),
-        exact=jnp.zeros((b,), bool),
-    )
+    state = _fresh_state(b, cfg)
 
     def lanes_run(x, state, k):
         def body(_, c):
@@ -253,13 +258,7 @@ def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hess
     xt = xt.at[2].set(head.theta)
     lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
     b = x.shape[0]
-    state = lm_lanes.LaneState(
-        damping=jnp.full((b,), cfg.damping),
-        nu=jnp.full((b,), 2.0),
-        num_steps=jnp.zeros((b,), jnp.int32),
-        converged=jnp.zeros((b,), bool),
-        exact=jnp.zeros((b,), bool),
-    )
+    state = _fresh_state(b, cfg)
 
     @jax.jit
     def run(x, lp, k):  # k traced: one compilation per layout
