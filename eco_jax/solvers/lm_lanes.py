@@ -59,8 +59,7 @@ from ._result import SolverResult, default_tol
 from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
 
 BANDWIDTH = 5  # lower bandwidth of H_p: rows j and j + 2 share a residual, 2 unknowns per row
-HEADING_MAXITER = 8  # Newton steps of the heading terms (real-log plans: 1 - 3)
-SPLIT = True
+HEADING_MAXITER = 8  # Newton steps of the heading terms (4,096 real-log plans: 1 - 4)
 # lanes per batch: min(LANES, max(MIN_LANES, B // 16)). Fewer lanes drain faster at the end of a
 # small batch, more amortise each trip over more plans. Measured on 2 cores, N = 6, float64,
 # us per plan: B = 4096 (B = 16384): 96 / 128 / 192 / 256 lanes 16.4 / 15.6 (17.5) / 15.2 (16.6)
@@ -366,6 +365,16 @@ def band_solve(bands: list, rhs: list) -> list:
     return band_substitute(band_factor(bands), rhs)
 
 
+def _rows(a) -> list:
+    """The rows a[0], a[1], ... of an (n, L) array, as the banded solvers take them."""
+    return [a[i] for i in range(a.shape[0])]
+
+
+def heading_factor(lp: LaneProblem) -> BandFactor:
+    """``band_factor`` of Q (``heading_hessian``): constant in x, one per plan."""
+    return band_factor([_rows(v) for v in heading_hessian(lp)])
+
+
 def _materialize(go, fn, *args):
     """fn(*args), its outputs written to memory: XLA's CPU fusion otherwise copies a long
     elementwise chain into every consumer (measured: the trial evaluation ran six times per
@@ -464,10 +473,7 @@ def _iterate(x, state, lp, config, carried):
     g_p = jnp.transpose(lin.grad[:2], (1, 0, 2)).reshape((2 * n, lam.shape[0]))  # s = 2 j + c
 
     def solve(hp, gp):
-        def rows(a):
-            return [a[i] for i in range(a.shape[0])]
-
-        bands = [rows(hp[0] + lam * scale_p)] + [rows(v) for v in hp[1:]]
+        bands = [_rows(hp[0] + lam * scale_p)] + [_rows(v) for v in hp[1:]]
         if config.hessian == "hybrid":  # the curvature where the lane is in its Newton phase
             c1, c2 = (jnp.where(state.exact, v, 0.0) for v in lin.curv)
             for j in range(n):
@@ -475,15 +481,11 @@ def _iterate(x, state, lp, config, carried):
                 bands[3][2 * j + 1] = bands[3][2 * j + 1] + c1[j]
                 bands[3][2 * j] = bands[3][2 * j] + c2[j]
                 bands[5][2 * j + 1] = bands[5][2 * j + 1] - c2[j]
-        return jnp.stack(band_solve(bands, rows(-gp)))
+        return jnp.stack(band_solve(bands, _rows(-gp)))
 
     def solve_t(ht, gt):
-        def rows(a):
-            return [a[i] for i in range(a.shape[0])]
-
-        return jnp.stack(
-            band_solve([rows(ht[0] + lam * scale_t)] + [rows(v) for v in ht[1:]], rows(-gt))
-        )
+        bands = [_rows(ht[0] + lam * scale_t)] + [_rows(v) for v in ht[1:]]
+        return jnp.stack(band_solve(bands, _rows(-gt)))
 
     d_p = _materialize(go, solve, lin.hess_p, g_p)
     gd = jnp.sum(g_p * d_p, axis=0)
@@ -662,8 +664,8 @@ def relaxed_headings(
     g = 2.0 * lp.w_s * (_pad(d2, 2, 0) - 2.0 * _pad(d2, 1, 1) + _pad(d2, 0, 2))[n_anchor:]
     g = jnp.where(lp.pinned, 0.0, g)
     if factor is None:
-        factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
-    d = band_substitute(factor, [-g[i] for i in range(n)])
+        factor = heading_factor(lp)
+    d = band_substitute(factor, _rows(-g))
     up = uz[n_anchor:] + jnp.stack(d)
     ok = jnp.all(jnp.isfinite(up), axis=0)
     return jnp.where(ok, up, x0[2])
@@ -731,10 +733,9 @@ def solve_headings(
     Returns:
         HeadingResult per lane.
     """
-    n = theta.shape[0]
     tol = default_tol(theta.dtype) if tol is None else tol
     if factor is None:
-        factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
+        factor = heading_factor(lp)
     _, f, g = heading_terms(theta, lp)
 
     eps = jnp.finfo(theta.dtype).eps
@@ -744,7 +745,7 @@ def solve_headings(
 
     def body(c):
         th, f, g, steps, done, conv = c
-        d = jnp.stack(band_substitute(factor, [-g[i] for i in range(n)]))
+        d = jnp.stack(band_substitute(factor, _rows(-g)))
         tn = th + d
         # working precision, as the LM's stop: the decrease the step can bring, g Q^-1 g / 2,
         # is below the round-off of f, so f cannot resolve any further progress
@@ -805,9 +806,8 @@ def solve_batch(
     lanes = min(LANES, max(MIN_LANES, x0.shape[0] // 16)) if lanes is None else lanes
     lp = lane_problems(jax.tree.map(sg, problems), jax.tree.map(sg, weights))
     starts = jnp.transpose(sg(x0), (2, 1, 0))  # (3, N, B)
-    n = starts.shape[1]
     tol = default_tol(starts.dtype) if config.tol is None else config.tol
-    factor = band_factor([[v[i] for i in range(n)] for v in heading_hessian(lp)])
+    factor = heading_factor(lp)
     head = solve_headings(starts[2], lp, factor, tol)
     if config.multistart:
         relaxed = relaxed_headings(starts, lp, factor)
