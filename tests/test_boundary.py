@@ -9,7 +9,7 @@ import eco_jax as eco
 from eco_jax import boundary
 
 
-@pytest.mark.parametrize("start,end", itertools.product(boundary.STARTS, boundary.ENDS))
+@pytest.mark.parametrize("start,end", list(itertools.product(boundary.STARTS, boundary.ENDS)))
 def test_masks(start, end):
     h = np.array([[-2.0, 0, 0], [-1.0, 0, 0]])
     p = boundary.make_problem(

@@ -24,7 +24,7 @@ def inputs():
 
 def _plans(inputs):
     with jax.enable_x64(True):
-        return np.asarray(studies._emulate(inputs, CFG, emulate.PROFILES[CFG.profile]))
+        return np.asarray(studies.paper._emulate(inputs, CFG, emulate.PROFILES[CFG.profile]))
 
 
 def test_inputs_are_consecutive_real_windows(inputs):
