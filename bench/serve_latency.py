@@ -1,0 +1,191 @@
+"""Per-call overhead of the AlpaSim egodriver proxy (``eco-jax serve alpasim``) on ``drive``.
+
+Run ``python bench/serve_latency.py`` (300 calls a path; ``--quick``: 60, a CI smoke). Three
+processes, as deployed: a driver (a carla-driver-interface ``BaseDriver`` in alpasim mode whose
+plan is an arc plus AR(1) noise, 0.1 s poses to 3 s, ``--samples`` sampled alternatives), the
+proxies (one refining, one ``--dry-run``, in one process, compiled before serving with
+``serve.alpasim.warm_up``), and this client, the runtime: one session per path, an ego driving
+the same arc at 10 Hz with its egomotion submitted before every ``drive``, the three paths'
+drive calls interleaved step by step (rotating order) so load drifts hit all three alike.
+
+Columns: wall time of one ``drive`` call seen by the runtime (p50, p99) for the driver directly,
+through the dry-run proxy (the gRPC hop: two more (de)serialisations and a second loopback
+call) and through the refining proxy (the hop plus ECO on every trajectory); the overhead rows
+are the paired per-step differences to the direct call.
+"""
+
+import argparse
+import datetime
+import multiprocessing as mp
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+GOAL_P99_MS = 5.0  # issue 17: p99 overhead per drive call on 2 cores
+STEP_US = 100_000  # 10 Hz egomotion and drive calls
+
+
+def _cpu() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def _arc(t: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) of the ego's route at times t (s): 8 m/s on a 0.05 rad/s arc."""
+    v, w = 8.0, 0.05
+    return np.stack([v / w * np.sin(w * t), v / w * (1 - np.cos(w * t)), w * t], -1)
+
+
+def _driver_process(samples: int, ports, stop) -> None:
+    from carla_driver_interface.driver import BaseDriver, DriveResult
+    from carla_driver_interface.geometry import Pose, Trajectory
+    from carla_driver_interface.server import serving
+
+    class ArcNoise(BaseDriver):
+        name = "arc_noise"
+
+        def _plan(self, pose, rng, now_us):
+            t = 0.1 * np.arange(1, 31)
+            e = np.zeros((30, 2))
+            for i, w in enumerate(rng.standard_normal((30, 2))):
+                e[i] = (0.7 * e[i - 1] if i else 0.0) + 0.71 * w
+            local = _arc(now_us * 1e-6 + t)
+            local[:, :2] += 0.3 * e * (t / 3.0)[:, None]
+            plan, inv = Trajectory.empty(), pose.inverse()
+            for i in range(30):
+                p = Pose.from_xyz_yaw(local[i, 0], local[i, 1], 0.0, local[i, 2])
+                plan.append(now_us + (i + 1) * STEP_US, inv @ p)
+            return plan
+
+        def drive(self, ctx):
+            s = ctx.session
+            pose = s.latest_pose() or Pose.identity()
+            rng = np.random.default_rng([s.seed, s.drive_count])
+            plans = [self._plan(pose, rng, ctx.time_now_us) for _ in range(1 + samples)]
+            return DriveResult(trajectory_in_rig=plans[0], sampled_trajectories_in_rig=plans[1:])
+
+    with serving(ArcNoise(), port=0, host="127.0.0.1", mode="alpasim") as port:
+        ports.put(port)
+        stop.wait()
+
+
+def _proxy_process(upstream: int, ports, stop) -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # as the CLI does
+    from eco_jax.serve.alpasim import ProxyConfig, serving, warm_up
+
+    config = ProxyConfig()
+    warm = warm_up(config, horizons_s=(3.0,))
+    with (
+        serving(f"127.0.0.1:{upstream}", config=config) as (_, eco_port),
+        serving(f"127.0.0.1:{upstream}", config=ProxyConfig(dry_run=True)) as (_, dry_port),
+    ):
+        ports.put((eco_port, dry_port, warm))
+        stop.wait()
+
+
+def _run(calls: int, samples: int):
+    import grpc
+    from carla_driver_interface.geometry import Pose
+    from carla_driver_interface.protocol import EgodriverServiceStub, channel_options, egodriver_pb2
+
+    ctx = mp.get_context("spawn")  # no fork of grpc or jax state
+    stop, ports = ctx.Event(), ctx.Queue()
+    driver = ctx.Process(target=_driver_process, args=(samples, ports, stop), daemon=True)
+    driver.start()
+    driver_port = ports.get(timeout=120)
+    proxies = ctx.Process(target=_proxy_process, args=(driver_port, ports, stop), daemon=True)
+    proxies.start()
+    eco_port, dry_port, warm = ports.get(timeout=600)
+    paths = {"direct": driver_port, "dry-run proxy": dry_port, "ECO proxy": eco_port}
+    stubs = {
+        name: EgodriverServiceStub(
+            grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options())
+        )
+        for name, port in paths.items()
+    }
+    times = {name: [] for name in paths}
+    refined = 0
+    try:
+        for name, stub in stubs.items():
+            stub.start_session(
+                egodriver_pb2.DriveSessionRequest(session_uuid=name, random_seed=1), timeout=30
+            )
+        warmup = 20  # untimed: the history fills, the last shapes compile
+        for k in range(warmup + calls):
+            now = k * STEP_US
+            q = _arc(np.array([now * 1e-6]))[0]
+            pose = Pose.from_xyz_yaw(q[0], q[1], 0.0, q[2]).to_proto_at_time(now)
+            order = list(stubs)[k % 3 :] + list(stubs)[: k % 3]
+            answers = {}
+            for name in order:
+                ego = egodriver_pb2.RolloutEgoTrajectory(session_uuid=name)
+                ego.trajectory.poses.append(pose)
+                stubs[name].submit_egomotion_observation(ego, timeout=30)
+                request = egodriver_pb2.DriveRequest(session_uuid=name, time_now_us=now)
+                t0 = time.perf_counter()
+                answers[name] = stubs[name].drive(request, timeout=60)
+                if k >= warmup:
+                    times[name].append((time.perf_counter() - t0) * 1e3)
+            a, b = answers["direct"].trajectory, answers["ECO proxy"].trajectory
+            refined += k >= warmup and a != b
+            assert answers["dry-run proxy"].trajectory == a
+    finally:
+        stop.set()
+        proxies.join(10)
+        driver.join(10)
+    return {name: np.array(ts) for name, ts in times.items()}, warm, refined
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="60 calls a path (CI smoke)")
+    parser.add_argument("--calls", type=int, default=300, help="timed drive calls a path")
+    parser.add_argument("--samples", type=int, default=0, help="sampled trajectories a drive")
+    args = parser.parse_args()
+    calls = 60 if args.quick else args.calls
+    load0 = os.getloadavg()[0]
+    times, warm, refined = _run(calls, args.samples)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    import grpc
+    import jax
+
+    print(
+        f"# eco_jax AlpaSim proxy overhead per drive call, {datetime.date.today()}: {_cpu()}, "
+        f"{cores} cores, Python {platform.python_version()}, jax {jax.__version__}, grpcio "
+        f"{grpc.__version__}, load average {load0:.1f} -> {os.getloadavg()[0]:.1f}"
+    )
+    print(
+        f"# {calls} timed calls a path after 20 untimed; 1 + {args.samples} trajectories of 31 "
+        f"poses (0.1 s to 3 s) a drive; ECO refined {refined} of {calls} plans; proxy warm-up "
+        f"{warm:.1f} s"
+    )
+    print("| path | calls | p50 ms | p99 ms |")
+    print("|---|---|---|---|")
+    for name, ts in times.items():
+        print(f"| {name} | {len(ts)} | {np.percentile(ts, 50):.2f} | {np.percentile(ts, 99):.2f} |")
+    for name in ("dry-run proxy", "ECO proxy"):
+        d = times[name] - times["direct"]
+        print(
+            f"| overhead, {name} - direct (paired) | {len(d)} | {np.percentile(d, 50):.2f} | "
+            f"{np.percentile(d, 99):.2f} |"
+        )
+    p99 = np.percentile(times["ECO proxy"] - times["direct"], 99)
+    verdict = "met" if p99 <= GOAL_P99_MS else "NOT met"
+    print(f"# goal p99 overhead <= {GOAL_P99_MS:.0f} ms on 2 cores: {verdict} ({p99:.2f} ms)")
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
