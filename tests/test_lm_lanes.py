@@ -1,4 +1,4 @@
-"""The batch-last LM lanes (solvers/lm_lanes.py) against the per-plan LM solve they replace.
+"""The batch-last LM lanes (solvers/lm_lanes*.py) against the per-plan LM solve they replace.
 
 References: ``gauss_newton`` (autodiff residual Jacobian, dense Cholesky) on real-log plans. The
 hand-written linearisation must equal autodiff's, one lane iteration must equal
@@ -17,7 +17,15 @@ import pytest
 import eco_jax as eco
 from eco_jax import cost
 from eco_jax.boundary import Boundary, make_problem
-from eco_jax.solvers import GaussNewtonConfig, gauss_newton, lm_lanes
+from eco_jax.solvers import (
+    GaussNewtonConfig,
+    gauss_newton,
+    lm_lanes,
+    lm_lanes_banded,
+    lm_lanes_headings,
+    lm_lanes_linearization,
+    lm_lanes_problem,
+)
 
 from . import helpers
 
@@ -111,7 +119,9 @@ def test_linearize_matches_autodiff(x64):
     gauss_newton's 2 J^T J (positions and headings decoupled, so H is block diagonal)."""
     x, problems, w = _lane_inputs(64)
     b, n = x.shape[0], x.shape[1]
-    lin = lm_lanes.linearize(jnp.transpose(x, (2, 1, 0)), lm_lanes.lane_problems(problems, w))
+    lin = lm_lanes_linearization.linearize(
+        jnp.transpose(x, (2, 1, 0)), lm_lanes_problem.lane_problems(problems, w)
+    )
     val = jax.vmap(cost.solver_objective)(x, problems, w)
     grad = jax.vmap(jax.grad(cost.solver_objective))(x, problems, w)
     np.testing.assert_allclose(lin.value, val, rtol=1e-12)
@@ -123,7 +133,7 @@ def test_linearize_matches_autodiff(x64):
     hess = np.asarray(hess).reshape(b, n, 3, n, 3)
     dense_p, dense_t = np.zeros((b, 2 * n, 2 * n)), np.zeros((b, n, n))
     bands = np.asarray(lin.hess_p)
-    for k in range(lm_lanes.BANDWIDTH + 1):
+    for k in range(lm_lanes_linearization.BANDWIDTH + 1):
         for s in range(k, 2 * n):
             dense_p[:, s, s - k] = dense_p[:, s - k, s] = bands[k, s]
     for k in range(3):
@@ -148,11 +158,11 @@ def test_band_solve_is_a_cholesky_solve(x64):
     dense += 2 * n * np.eye(n)  # diagonally dominant: positive definite
     rhs = rng.standard_normal((n, lanes))
     bands = [[jnp.asarray(dense[:, i, i - k]) for i in range(n)] for k in range(w + 1)]
-    got = np.stack(lm_lanes.band_solve(bands, [jnp.asarray(r) for r in rhs]))
+    got = np.stack(lm_lanes_banded.band_solve(bands, [jnp.asarray(r) for r in rhs]))
     want = np.linalg.solve(dense, rhs.T[..., None])[..., 0].T
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
     bad = [[-v for v in row] for row in bands]  # negative definite: NaN, never a silent answer
-    assert np.isnan(np.stack(lm_lanes.band_solve(bad, [jnp.asarray(r) for r in rhs]))).all()
+    assert np.isnan(np.stack(lm_lanes_banded.band_solve(bad, [jnp.asarray(r) for r in rhs]))).all()
 
 
 @pytest.mark.parametrize("hessian", ["gauss_newton", "hybrid"])
@@ -178,7 +188,7 @@ def test_lane_iterations_equal_gauss_newton_updates(x64, hessian):
         return jax.lax.fori_loop(0, k, lambda _, c: gauss_newton.update(*c, p, w, cfg), (x, s))
 
     gn_jit = jax.jit(jax.vmap(gn_run, in_axes=(0, 0, 0, None)))
-    lp = lm_lanes.lane_problems(problems, w)
+    lp = lm_lanes_problem.lane_problems(problems, w)
     state = _fresh_state(b, cfg)
 
     def lanes_run(x, state, k):
@@ -187,7 +197,7 @@ def test_lane_iterations_equal_gauss_newton_updates(x64, hessian):
             return x, s, c[2]
 
         x, state, _ = jax.lax.fori_loop(0, k, body, (x, state, jnp.zeros(b)))
-        return x, state, lm_lanes.linearize(x, lp, hessian=False).value
+        return x, state, lm_lanes_linearization.linearize(x, lp, hessian=False).value
 
     lanes_jit = jax.jit(lanes_run)
     for k in (4, 12):  # mid-solve (some lanes still iterating) and near the end
@@ -207,8 +217,8 @@ def test_lane_iterations_equal_gauss_newton_updates(x64, hessian):
 
 def test_relaxed_headings_match_the_per_plan_relaxed_start(x64):
     x, problems, w = _lane_inputs(64, seed=4, noise=0.5)  # noisy headings: winding matters
-    got = lm_lanes.relaxed_headings(
-        jnp.transpose(x, (2, 1, 0)), lm_lanes.lane_problems(problems, w)
+    got = lm_lanes_headings.relaxed_headings(
+        jnp.transpose(x, (2, 1, 0)), lm_lanes_problem.lane_problems(problems, w)
     )
     want = jax.vmap(gauss_newton.relaxed_start)(x, problems, w)[..., 2]
     np.testing.assert_allclose(np.asarray(got).T, want, atol=1e-9)
@@ -219,10 +229,10 @@ def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
     point is a minimum of the whole objective over the headings: autodiff's gradient of
     cost.solver_objective vanishes there and its heading block is positive definite."""
     x, problems, w = _lane_inputs(64, seed=5, noise=0.5)
-    lp = lm_lanes.lane_problems(problems, w)
+    lp = lm_lanes_problem.lane_problems(problems, w)
     xt = jnp.transpose(x, (2, 1, 0))
-    starts = {"own": xt[2], "relaxed": lm_lanes.relaxed_headings(xt, lp)}
-    solve = jax.jit(lm_lanes.solve_headings, static_argnames="tol")
+    starts = {"own": xt[2], "relaxed": lm_lanes_headings.relaxed_headings(xt, lp)}
+    solve = jax.jit(lm_lanes_headings.solve_headings, static_argnames="tol")
     grad = jax.jit(jax.vmap(jax.grad(cost.solver_objective)))
     hessian = jax.jit(jax.vmap(jax.hessian(cost.solver_objective)))
     for name, theta0 in starts.items():
@@ -231,10 +241,10 @@ def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
         tight = solve(theta0, lp, tol=1e-15)
         assert tight.converged.all(), name
         np.testing.assert_allclose(tight.value, res.value, rtol=1e-12)
-        f0 = lm_lanes.heading_terms(theta0, lp)[1]
+        f0 = lm_lanes_headings.heading_terms(theta0, lp)[1]
         assert np.all(res.value <= f0 + 1e-12), name
         assert res.converged.all(), name
-        assert np.asarray(res.num_steps).max() <= lm_lanes.HEADING_MAXITER
+        assert np.asarray(res.num_steps).max() <= lm_lanes_headings.HEADING_MAXITER
         if name == "own":
             assert np.asarray(res.num_steps).max() >= 2  # some plans change wrap branch
         xs = x.at[..., 2].set(np.asarray(res.theta).T)
@@ -242,7 +252,9 @@ def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
         scale = 1.0 + jax.vmap(cost.solver_objective)(xs, problems, w)
         assert np.all(np.linalg.norm(g, axis=1) <= 1e-8 * scale), name
         assert np.linalg.eigvalsh(hessian(xs, problems, w)[:, :, 2, :, 2]).min() > 0, name
-        np.testing.assert_allclose(res.value, lm_lanes.heading_terms(res.theta, lp)[1], rtol=1e-12)
+        np.testing.assert_allclose(
+            res.value, lm_lanes_headings.heading_terms(res.theta, lp)[1], rtol=1e-12
+        )
 
 
 @pytest.mark.parametrize("hessian", ["gauss_newton", "hybrid"])
@@ -252,9 +264,9 @@ def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hess
     the same positions and the solved headings: splitting f changes nothing."""
     cfg = GaussNewtonConfig(multistart=False, hessian=hessian)
     x, problems, w = _lane_inputs(48, seed=6)
-    lp = lm_lanes.lane_problems(problems, w)
+    lp = lm_lanes_problem.lane_problems(problems, w)
     xt = jnp.transpose(x, (2, 1, 0))
-    head = lm_lanes.solve_headings(xt[2], lp)
+    head = lm_lanes_headings.solve_headings(xt[2], lp)
     xt = xt.at[2].set(head.theta)
     lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
     b = x.shape[0]
@@ -273,7 +285,9 @@ def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hess
         def body(_, c):
             return lm_lanes.update_carried(c[0], c[1], lp, cfg, c[3])
 
-        lin = lm_lanes.Carried(*lm_lanes.linearize_positions(x, lp, hessian=False)[:3])
+        lin = lm_lanes.Carried(
+            *lm_lanes_linearization.linearize_positions(x, lp, hessian=False)[:3]
+        )
         init = (x, state, lm_lanes.StepInfo(jnp.zeros(b), jnp.zeros(b)), lin)
         return jax.lax.fori_loop(0, k, body, init)
 
@@ -291,6 +305,34 @@ def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hess
         np.testing.assert_array_equal(xc, xp)  # the same arithmetic, bit for bit
         np.testing.assert_array_equal(sc.num_steps, sp.num_steps)
         np.testing.assert_array_equal(sc.damping, sp.damping)
-        want = lm_lanes.linearize_positions(xc, lp_p, hessian=False)
+        want = lm_lanes_linearization.linearize_positions(xc, lp_p, hessian=False)
         np.testing.assert_allclose(lin.value, want.value, rtol=1e-12)
         np.testing.assert_allclose(lin.grad, want.grad, rtol=1e-9, atol=1e-12)
+
+
+def test_lm_lanes_reexports_its_seams():
+    """The names that moved to the seam modules stay reachable as ``lm_lanes.X``, the same
+    objects, so callers of the lanes from before the split keep working."""
+    homes = {
+        lm_lanes_problem: ["LaneProblem", "lane_problems"],
+        lm_lanes_banded: [
+            "BandFactor",
+            "band_factor",
+            "band_substitute",
+            "band_solve",
+            "band_rows",
+        ],
+        lm_lanes_headings: [
+            "HEADING_MAXITER",
+            "HeadingResult",
+            "heading_factor",
+            "heading_hessian",
+            "heading_terms",
+            "relaxed_headings",
+            "solve_headings",
+        ],
+        lm_lanes_linearization: ["BANDWIDTH", "Linearization", "linearize", "linearize_positions"],
+    }
+    for module, names in homes.items():
+        for name in names:
+            assert getattr(lm_lanes, name) is getattr(module, name), name

@@ -6,31 +6,34 @@ The per-plan backend (``gauss_newton``) forms r, J^T r and J^T J with autodiff a
 same Levenberg-Marquardt iteration (same model, damping, gain ratio, working-precision stop and
 stopping test; ``tests/test_lm_lanes.py`` checks the iterates against ``gauss_newton.update``) on
 arrays whose LAST axis is the batch ("lanes"), so that every operation is one elementwise loop
-over the lanes, and exploits the structure of ECO's Gauss-Newton system:
+over the lanes, and exploits the structure of ECO's Gauss-Newton system. The lanes are split by
+seam; a module imports only those above it in this list:
 
-Notation (L lanes; z rows 0..M-1 = A anchored rows, then N plan rows j = 0..N-1)
-    x        (3, N, L)  plan poses, coordinate-major (x, y, theta)
-    Q        (N, N)     per lane, pentadiagonal: the Gauss-Newton Hessian of S, D and the pins
-                        for ONE coordinate (S and D treat x, y and theta alike; the wrap has
-                        slope 1); stored as the bands Q[j, j], Q[j, j-1], Q[j, j-2]
-    H_p      (2N, 2N)   the position block, unknowns interleaved (x_0, y_0, x_1, ...):
-                        Q (x) I_2 + 2 J_C^T J_C; a turn residual touches three consecutive rows,
-                        so H_p is banded with lower bandwidth 5
-    H_theta  = Q        the heading block; headings and positions never share a residual, so
-                        H = diag(H_p, H_theta) and f = f_p(positions) + f_theta(headings)
-    curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r) touches only the
-                        off-diagonal entries of H_p's blocks (j, j-1) and (j, j-2)
+    lm_lanes_problem        the problems batch last (``LaneProblem``) and the row helpers
+    lm_lanes_banded         the banded Cholesky per lane (``band_factor``, ``band_solve``)
+    lm_lanes_headings       the heading terms and their Newton solve (``solve_headings``)
+    lm_lanes_linearization  the position terms by hand: r, g and the bands of H_p
+    lm_lanes                the LM update, the lane work queue and the batch entry (this module)
+
+Their public names stay reachable here as well (``lm_lanes.solve_headings``).
+
+Notation (L lanes; Q and H_p as in ``lm_lanes_linearization``)
+    x        (3, N, L)  plan poses, coordinate-major (x, y, theta); (2, N, L) the positions
+    H        = diag(H_p, H_theta): headings and positions never share a residual, so
+             f = f_p(positions) + f_theta(headings)
+    curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r), added to the
+                        off-diagonal entries of H_p's blocks (j, j-1) and (j, j-2) for a lane
+                        in its Newton phase
     damping  (H + lam diag(scale)) d = -g, scale = diag(H) + max(diag(H)) eps + eps (as the
              per-plan backend), predicted decrease -(g.d + d.H.d / 2) with
              d.H.d = -g.d - lam sum(scale d^2) (exact in exact arithmetic: A d = -g)
 
 Because f splits, ``solve_batch`` solves the two parts apart. The heading terms are a wrapped
 linear least-squares problem with the constant Hessian Q: ``solve_headings`` takes Newton steps
-with one factorisation of Q per plan (each step descends, and it is exact once the wrap branch
-stops changing: 1 step for 97 % of real-log plans), from the plan's headings and from the
-relaxed ones. Only the positions run Levenberg-Marquardt (``update`` with x = (2, N, L)), one
-job per plan; ``update`` still runs the joint (3, N, L) problem, the form the tests compare with
-``gauss_newton.update`` iterate by iterate.
+with one factorisation of Q per plan (1 step for 97 % of real-log plans; ``lm_lanes_headings``),
+from the plan's headings and from the relaxed ones. Only the positions run Levenberg-Marquardt
+(``update`` with x = (2, N, L)), one job per plan; ``update`` still runs the joint (3, N, L)
+problem, the form the tests compare with ``gauss_newton.update`` iterate by iterate.
 
 The lane work queue (``solve_lanes``) keeps every lane busy: a lane whose job converged or hit
 ``maxiter`` writes its result and takes the next job. A lane carries (x, lam, nu, steps,
@@ -44,7 +47,6 @@ about 8 us per plan-iteration for vmap(gauss_newton.update); the headings about 
 elementwise chains into every consumer; ``_materialize`` stops that at the stage boundaries.
 """
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -54,12 +56,28 @@ from jax import lax
 from .. import cost
 from .._types import Array, Bool, Float, Int
 from ..boundary import Problem, apply_pins
-from ..trajectory import triple_mask
 from ._result import SolverResult, default_tol
 from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
+from .lm_lanes_banded import BandFactor as BandFactor
+from .lm_lanes_banded import band_factor as band_factor
+from .lm_lanes_banded import band_rows as band_rows
+from .lm_lanes_banded import band_solve as band_solve
+from .lm_lanes_banded import band_substitute as band_substitute
+from .lm_lanes_headings import HEADING_MAXITER as HEADING_MAXITER
+from .lm_lanes_headings import HeadingResult as HeadingResult
+from .lm_lanes_headings import heading_factor as heading_factor
+from .lm_lanes_headings import heading_hessian as heading_hessian
+from .lm_lanes_headings import heading_terms as heading_terms
+from .lm_lanes_headings import relaxed_headings as relaxed_headings
+from .lm_lanes_headings import solve_headings as solve_headings
+from .lm_lanes_linearization import BANDWIDTH as BANDWIDTH
+from .lm_lanes_linearization import Linearization as Linearization
+from .lm_lanes_linearization import linearize as linearize
+from .lm_lanes_linearization import linearize_positions as linearize_positions
+from .lm_lanes_problem import LaneProblem as LaneProblem
+from .lm_lanes_problem import lane_problems as lane_problems
+from .lm_lanes_problem import lanewise
 
-BANDWIDTH = 5  # lower bandwidth of H_p: rows j and j + 2 share a residual, 2 unknowns per row
-HEADING_MAXITER = 8  # Newton steps of the heading terms (4,096 real-log plans: 1 - 4)
 # lanes per batch: min(LANES, max(MIN_LANES, B // 16)). Fewer lanes drain faster at the end of a
 # small batch, more amortise each trip over more plans. Measured on 2 cores, N = 6, float64,
 # us per plan: B = 4096 (B = 16384): 96 / 128 / 192 / 256 lanes 16.4 / 15.6 (17.5) / 15.2 (16.6)
@@ -67,312 +85,6 @@ HEADING_MAXITER = 8  # Newton steps of the heading terms (4,096 real-log plans: 
 # 16 / 32 / 64 lanes 30.3 / 25.6 / 29.7; B = 64: 16 / 32 / 64 lanes 44.4 / 39.3 / 58.7
 LANES = 192
 MIN_LANES = 32
-
-
-class LaneProblem(NamedTuple):
-    """ECO problems, batch last (leaf shapes below end in L).
-
-    Attributes:
-        ref: (3, N, L) the policies' plans x0.
-        anchor: (3, A, L) anchored poses (zeros where missing).
-        anchor_valid: (A, L) bool, anchored rows that exist.
-        tri: (M-2, L) 1.0 where the triple of z rows (t, t+1, t+2) exists, else 0.0.
-        pinned: (N, L) bool, plan rows held at `ref`.
-        w_s, w_c, w_d: (L,) ECO weights.
-        offset: (L,) the objective of the terms solved apart (the headings, when ``update``
-            runs on positions only), or None.
-    """
-
-    ref: Float[Array, "3 N L"]
-    anchor: Float[Array, "3 A L"]
-    anchor_valid: Bool[Array, "A L"]
-    tri: Float[Array, "M2 L"]
-    pinned: Bool[Array, "N L"]
-    w_s: Float[Array, "L"]
-    w_c: Float[Array, "L"]
-    w_d: Float[Array, "L"]
-    offset: Float[Array, "L"] | None = None
-
-
-def lane_problems(problems: Problem, weights: cost.Weights) -> LaneProblem:
-    """Batch-last copy of batched problems (leading dim B on every leaf) and (B,) weights."""
-    valid = jnp.concatenate([problems.anchor_valid, jnp.ones(problems.pinned.shape, bool)], axis=1)
-    tri = jax.vmap(triple_mask)(valid)
-    dtype = problems.ref.dtype
-    return LaneProblem(
-        ref=jnp.transpose(problems.ref, (2, 1, 0)),
-        anchor=jnp.transpose(problems.anchor, (2, 1, 0)),
-        anchor_valid=problems.anchor_valid.T,
-        tri=tri.T.astype(dtype),
-        pinned=problems.pinned.T,
-        w_s=jnp.asarray(weights.w_s, dtype),
-        w_c=jnp.asarray(weights.w_c, dtype),
-        w_d=jnp.asarray(weights.w_d, dtype),
-    )
-
-
-def _lanewise(fn):
-    """Run `fn` with numpy rank promotion allowed: batch-last code broadcasts (L,) per-lane
-    scalars against (..., L) rows on purpose (the tests raise on implicit promotion)."""
-
-    @functools.wraps(fn)
-    def wrapped(*args, **kwargs):
-        with jax.numpy_rank_promotion("allow"):
-            return fn(*args, **kwargs)
-
-    return wrapped
-
-
-def _wrap(a):
-    """``trajectory.wrap`` as a - 2 pi round(a / 2 pi): the same angle in [-pi, pi] (ties at
-    +-pi may land on either end), several times cheaper on the CPU than the floating mod."""
-    return a - (2.0 * jnp.pi) * jnp.round(a * (0.5 / jnp.pi))
-
-
-def _pad(v, before: int, after: int):
-    """Zero-pad the row axis (second to last) of a (..., T, L) array."""
-    widths = [(0, 0)] * v.ndim
-    widths[v.ndim - 2] = (before, after)
-    return jnp.pad(v, widths)
-
-
-class Linearization(NamedTuple):
-    """Residuals, objective and gradient at x (the Hessian bands when asked for).
-
-    Attributes:
-        resid: (R, L) every weighted residual (S, C, D, pins); f = the sum of their squares.
-        value: (L,) f(x) = ``cost.solver_objective``.
-        grad: (3, N, L) gradient of f.
-        hess_p: (BANDWIDTH + 1, 2N, L) bands of H_p: hess_p[k, s] = H_p[s, s - k], s = 2 j + c;
-            or None.
-        hess_t: (3, N, L) bands of H_theta = Q: hess_t[k, j] = Q[j, j - k]; or None.
-        curv: (2, N, L) the turn penalty's curvature 2 sum_t r_t Hess(r_t) (``_add_curvature``):
-            q_{r-1} + q_{r-2} on block (j, j - 1) and q_{r-2} on block (j, j - 2), times the
-            rotation W^T = [[0, -1], [1, 0]] and -W^T; or None.
-    """
-
-    resid: Float[Array, "R L"]
-    value: Float[Array, "L"]
-    grad: Float[Array, "3 N L"]
-    hess_p: Float[Array, "6 n L"] | None
-    hess_t: Float[Array, "3 N L"] | None
-    curv: Float[Array, "2 N L"] | None = None
-
-
-def _free_pairs(pinned):
-    """Rows j that are free, and those where rows (j, j - 1) / (j, j - 2) both are: (N, L)."""
-    free = ~pinned
-    return free, free & _pad(free, 1, 0)[:-1], free & _pad(free, 2, 0)[:-2]
-
-
-@_lanewise
-def heading_hessian(lp: LaneProblem) -> Float[Array, "3 N L"]:
-    """Q, the Hessian of S, D and the pins for one coordinate (= H_theta), as its bands
-    Q[j, j], Q[j, j - 1], Q[j, j - 2]; constant in x. Plan row j is z row r = A + j."""
-    n_anchor = lp.anchor.shape[1]
-    free, free1, free2 = _free_pairs(lp.pinned)
-    t2, t1, t0 = (_pad(lp.tri, s, 2 - s)[n_anchor:] for s in (2, 1, 0))  # tri[r - s]
-    q0 = jnp.where(free, 2.0 * lp.w_s * (t2 + 4.0 * t1 + t0) + 2.0 * lp.w_d, 1.0)
-    q1 = jnp.where(free1, -4.0 * lp.w_s * (t2 + t1), 0.0)
-    q2 = jnp.where(free2, 2.0 * lp.w_s * t2, 0.0)
-    return jnp.stack([q0, q1, q2])
-
-
-@_lanewise
-def heading_terms(
-    theta: Float[Array, "N L"], lp: LaneProblem
-) -> tuple[Float[Array, "R L"], Float[Array, "L"], Float[Array, "N L"]]:
-    """The heading residuals (S's wrapped second differences, D's wrapped deviations, the pins),
-    their sum of squares f_theta and its gradient 2 J^T r; J^T J = Q / 2 (``heading_hessian``)."""
-    n_anchor = lp.anchor.shape[1]
-    pinned = lp.pinned
-    ref = lp.ref[-1]
-    zt = jnp.concatenate([lp.anchor[-1], jnp.where(pinned, ref, theta)], axis=0)  # (M, L)
-    sws, swd = jnp.sqrt(lp.w_s), jnp.sqrt(lp.w_d)
-    r_s = (sws * lp.tri) * _wrap(zt[2:] - 2.0 * zt[1:-1] + zt[:-2])  # (M-2, L)
-    r_d = swd * jnp.where(pinned, 0.0, _wrap(theta - ref))
-    half = jnp.sqrt(jnp.asarray(0.5, theta.dtype))
-    r_p = half * jnp.where(pinned, theta - ref, 0.0)
-    resid = jnp.concatenate([r_s, r_d, r_p])
-    value = jnp.sum(resid**2, axis=0)
-    g_s = _pad(r_s, 2, 0) - 2.0 * _pad(r_s, 1, 1) + _pad(r_s, 0, 2)  # (M, L)
-    grad = 2.0 * (sws * g_s[n_anchor:] + swd * r_d)
-    return resid, value, jnp.where(pinned, 2.0 * half * r_p, grad)
-
-
-@_lanewise
-def linearize_positions(
-    p: Float[Array, "2 N L"], lp: LaneProblem, hessian: bool = True
-) -> Linearization:
-    """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H_p = 2 J^T J of the position
-    terms (S's position rows, C, D's position rows, the pins) at positions p, by hand.
-
-    Row t of S and C touches z rows t, t+1, t+2, which is what the pads below spell out. `lp`
-    may hold 3 coordinates (x, y, theta) or only the 2 positions: its first two are read.
-    """
-    n_anchor, n = lp.anchor.shape[1], p.shape[1]
-    pinned = lp.pinned
-    ref = lp.ref[:2]
-    xp = jnp.where(pinned, ref, p)
-    z = jnp.concatenate([lp.anchor[:2], xp], axis=1)  # (2, M, L)
-    sws, swc, swd = jnp.sqrt(lp.w_s), jnp.sqrt(lp.w_c), jnp.sqrt(lp.w_d)
-
-    r_s = (sws * lp.tri) * (z[:, 2:] - 2.0 * z[:, 1:-1] + z[:, :-2])  # (2, M-2, L)
-
-    a = z[:, 1:-1] - z[:, :-2]
-    b = z[:, 2:] - z[:, 1:-1]
-    cross = a[0] * b[1] - a[1] * b[0]
-    excess = jnp.abs(cross) - cost.TURN_THRESHOLD
-    long_a = a[0] ** 2 + a[1] ** 2 > cost.MIN_TURN_SEGMENT**2
-    long_b = b[0] ** 2 + b[1] ** 2 > cost.MIN_TURN_SEGMENT**2
-    gate = (lp.tri > 0) & long_a & long_b & (excess > 0)
-    r_c = jnp.where(gate, swc * excess, 0.0)  # (M-2, L)
-
-    r_d = swd * (xp - ref)  # (2, N, L), zero on pinned rows
-    half = jnp.sqrt(jnp.asarray(0.5, p.dtype))
-    r_p = half * jnp.where(pinned, p - ref, 0.0)
-    lanes = p.shape[-1]
-    resid = jnp.concatenate(
-        [r_s.reshape(-1, lanes), r_c, r_d.reshape(-1, lanes), r_p.reshape(-1, lanes)]
-    )
-    value = jnp.sum(resid**2, axis=0)
-
-    g_s = _pad(r_s, 2, 0) - 2.0 * _pad(r_s, 1, 1) + _pad(r_s, 0, 2)  # (2, M, L)
-    sgn = jnp.where(gate, jnp.sign(cross), 0.0) * swc
-    da = jnp.stack([b[1], -b[0]])  # dc/da
-    db = jnp.stack([-a[1], a[0]])  # dc/db
-    u0, u1, u2 = -sgn * da, sgn * (da - db), sgn * db  # dr_c[t]/dp at z rows t, t+1, t+2
-    g_c = _pad(r_c * u0, 0, 2) + _pad(r_c * u1, 1, 1) + _pad(r_c * u2, 2, 0)  # (2, M, L)
-    grad = 2.0 * ((sws * g_s + g_c)[:, n_anchor:] + swd * r_d)
-    grad = jnp.where(pinned, 2.0 * half * r_p, grad)
-    if not hessian:
-        return Linearization(resid, value, grad, None, None)
-
-    free, free1, free2 = _free_pairs(pinned)
-    q0, q1, q2 = heading_hessian(lp)
-
-    def at(u, s):  # u[:, r - s] for the plan rows r (zero outside)
-        return _pad(u, s, 2 - s)[:, n_anchor:]
-
-    def outer(p, q, s, c, c2):  # p[c] q[c2] of residual r - s
-        return at(p[c : c + 1] * q[c2 : c2 + 1], s)[0]
-
-    def blk0(c, c2):  # turn part of block (j, j)
-        return 2.0 * (outer(u2, u2, 2, c, c2) + outer(u1, u1, 1, c, c2) + outer(u0, u0, 0, c, c2))
-
-    def blk1(c, c2):  # block (j, j - 1)
-        return 2.0 * (outer(u2, u1, 2, c, c2) + outer(u1, u0, 1, c, c2))
-
-    def blk2(c, c2):  # block (j, j - 2)
-        return 2.0 * outer(u2, u0, 2, c, c2)
-
-    def inter(even, odd):  # (N, L) pair -> (2N, L), s = 2 j + c
-        return jnp.stack([even, odd], axis=1).reshape((2 * n,) + even.shape[1:])
-
-    m0, m1, m2 = free.astype(p.dtype), free1.astype(p.dtype), free2.astype(p.dtype)
-    bands = [
-        inter(m0 * blk0(0, 0) + q0, m0 * blk0(1, 1) + q0),
-        inter(m1 * blk1(0, 1), m0 * blk0(1, 0)),
-        inter(m1 * blk1(0, 0) + q1, m1 * blk1(1, 1) + q1),
-        inter(m2 * blk2(0, 1), m1 * blk1(1, 0)),
-        inter(m2 * blk2(0, 0) + q2, m2 * blk2(1, 1) + q2),
-        inter(jnp.zeros_like(q0), m2 * blk2(1, 0)),
-    ]
-    # exact Hessian: 2 r_t Hess(r_t), Hess(c_t) = W on z rows (t, t+1) and (t+1, t+2), -W on
-    # (t, t+2) (``gauss_newton._turn_curvature``); q_t = 2 r_t sqrt(w_c) sign(c_t) 1_t
-    qt = 2.0 * r_c * sgn
-    curv = jnp.stack(
-        [m1 * (_pad(qt, 1, 1) + _pad(qt, 2, 0))[n_anchor:], m2 * _pad(qt, 2, 0)[n_anchor:]]
-    )
-    return Linearization(resid, value, grad, jnp.stack(bands), None, curv)
-
-
-@_lanewise
-def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -> Linearization:
-    """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H = 2 J^T J at x, by hand.
-
-    Same residuals as ``cost.residuals`` (S, C, D and the pin penalty; see ``cost``), as the
-    position terms (``linearize_positions``) and the heading terms (``heading_terms``), which
-    share no residual.
-    """
-    pos = linearize_positions(x[:2], lp, hessian)
-    r_t, f_t, g_t = heading_terms(x[2], lp)
-    return pos._replace(
-        resid=jnp.concatenate([pos.resid, r_t]),
-        value=pos.value + f_t,
-        grad=jnp.concatenate([pos.grad, g_t[None]]),
-        hess_t=heading_hessian(lp) if hessian else None,
-    )
-
-
-class BandFactor(NamedTuple):
-    """Banded Cholesky factor A = L L^T, per lane: low[i, j] = L[i, j] (i > j), inv[i] =
-    1 / L[i, i], each (L,)."""
-
-    low: dict
-    inv: list
-
-
-def band_factor(bands: list) -> BandFactor:
-    """Cholesky factor of a symmetric positive definite banded A per lane (unrolled).
-
-    Args:
-        bands: bands[k][i] = A[i, i - k], k = 0 .. w, each (L,) (entries with i - k < 0 are
-            ignored).
-
-    Returns:
-        The factor; NaN where A is not positive definite (the caller rejects non-finite steps).
-    """
-    w, n = len(bands) - 1, len(bands[0])
-    low = {}
-    inv = [None] * n
-    for i in range(n):
-        for j in range(max(0, i - w), i + 1):
-            s = bands[i - j][i]
-            for k in range(max(0, i - w), j):
-                s = s - low[i, k] * low[j, k]
-            if i == j:
-                inv[i] = lax.rsqrt(s)
-            else:
-                low[i, j] = s * inv[j]
-    return BandFactor(low, inv)
-
-
-def band_substitute(factor: BandFactor, rhs: list) -> list:
-    """Solve L L^T d = rhs (the two triangular solves); rhs and d as n rows (L,)."""
-    low, inv = factor
-    n = len(rhs)
-    y = [None] * n
-    for i in range(n):
-        s = rhs[i]
-        for k in range(i):
-            if (i, k) in low:
-                s = s - low[i, k] * y[k]
-        y[i] = s * inv[i]
-    d = [None] * n
-    for i in reversed(range(n)):
-        s = y[i]
-        for k in range(i + 1, n):
-            if (k, i) in low:
-                s = s - low[k, i] * d[k]
-        d[i] = s * inv[i]
-    return d
-
-
-def band_solve(bands: list, rhs: list) -> list:
-    """Solve A d = rhs per lane for symmetric positive definite banded A (``band_factor`` then
-    ``band_substitute``); d as n rows (L,), NaN where A is not positive definite."""
-    return band_substitute(band_factor(bands), rhs)
-
-
-def _rows(a) -> list:
-    """The rows a[0], a[1], ... of an (n, L) array, as the banded solvers take them."""
-    return [a[i] for i in range(a.shape[0])]
-
-
-def heading_factor(lp: LaneProblem) -> BandFactor:
-    """``band_factor`` of Q (``heading_hessian``): constant in x, one per plan."""
-    return band_factor([_rows(v) for v in heading_hessian(lp)])
 
 
 def _materialize(go, fn, *args):
@@ -415,7 +127,7 @@ class Carried(NamedTuple):
     grad: Float[Array, "C N L"]
 
 
-@_lanewise
+@lanewise
 def update(
     x: Float[Array, "C N L"], state: LaneState, lp: LaneProblem, config: GaussNewtonConfig
 ) -> tuple[Float[Array, "C N L"], LaneState, StepInfo]:
@@ -429,7 +141,7 @@ def update(
     return _iterate(x, state, lp, config, None)[:3]
 
 
-@_lanewise
+@lanewise
 def update_carried(
     x: Float[Array, "C N L"],
     state: LaneState,
@@ -473,7 +185,7 @@ def _iterate(x, state, lp, config, carried):
     g_p = jnp.transpose(lin.grad[:2], (1, 0, 2)).reshape((2 * n, lam.shape[0]))  # s = 2 j + c
 
     def solve(hp, gp):
-        bands = [_rows(hp[0] + lam * scale_p)] + [_rows(v) for v in hp[1:]]
+        bands = [band_rows(hp[0] + lam * scale_p)] + [band_rows(v) for v in hp[1:]]
         if config.hessian == "hybrid":  # the curvature where the lane is in its Newton phase
             c1, c2 = (jnp.where(state.exact, v, 0.0) for v in lin.curv)
             for j in range(n):
@@ -481,11 +193,11 @@ def _iterate(x, state, lp, config, carried):
                 bands[3][2 * j + 1] = bands[3][2 * j + 1] + c1[j]
                 bands[3][2 * j] = bands[3][2 * j] + c2[j]
                 bands[5][2 * j + 1] = bands[5][2 * j + 1] - c2[j]
-        return jnp.stack(band_solve(bands, _rows(-gp)))
+        return jnp.stack(band_solve(bands, band_rows(-gp)))
 
     def solve_t(ht, gt):
-        bands = [_rows(ht[0] + lam * scale_t)] + [_rows(v) for v in ht[1:]]
-        return jnp.stack(band_solve(bands, _rows(-gt)))
+        bands = [band_rows(ht[0] + lam * scale_t)] + [band_rows(v) for v in ht[1:]]
+        return jnp.stack(band_solve(bands, band_rows(-gt)))
 
     d_p = _materialize(go, solve, lin.hess_p, g_p)
     gd = jnp.sum(g_p * d_p, axis=0)
@@ -550,7 +262,7 @@ def _take(tree, idx):
     return jax.tree.map(lambda a: jnp.take(a, idx, axis=-1, mode="clip"), tree)
 
 
-@_lanewise
+@lanewise
 def solve_lanes(
     starts: Float[Array, "C N J"], lp: LaneProblem, config: GaussNewtonConfig, lanes: int
 ) -> LaneResult:
@@ -633,44 +345,6 @@ def solve_lanes(
     return lax.while_loop(cond, body, carry)[0]
 
 
-@_lanewise
-def relaxed_headings(
-    x0: Float[Array, "3 N L"], lp: LaneProblem, factor: BandFactor | None = None
-) -> Float[Array, "N L"]:
-    """``gauss_newton.relaxed_start``'s headings, batch last: the minimiser of the heading terms
-    without the wrap, after unwrapping the heading path row by row (one banded solve with Q).
-
-    Args:
-        x0: (3, N, L) plans.
-        lp: lane problems.
-        factor: ``band_factor`` of Q (``heading_hessian``), computed here when None.
-
-    Returns:
-        (N, L) headings; the plan's own where the solve is not finite.
-    """
-    n_anchor, n = lp.anchor.shape[1], x0.shape[1]
-    valid = [lp.anchor_valid[a] for a in range(n_anchor)] + [None] * n  # plan rows always exist
-    theta = [lp.anchor[2, a] for a in range(n_anchor)] + [x0[2, j] for j in range(n)]
-    first = theta[n_anchor]  # the first existing row's heading
-    for i in reversed(range(n_anchor)):
-        first = jnp.where(valid[i], theta[i], first)
-    u, prev = [], first
-    for i, t in enumerate(theta):
-        step = prev + _wrap(t - prev)
-        prev = step if valid[i] is None else jnp.where(valid[i], step, prev)
-        u.append(prev)
-    uz = jnp.stack(u)  # (M, L)
-    d2 = lp.tri * (uz[2:] - 2.0 * uz[1:-1] + uz[:-2])
-    g = 2.0 * lp.w_s * (_pad(d2, 2, 0) - 2.0 * _pad(d2, 1, 1) + _pad(d2, 0, 2))[n_anchor:]
-    g = jnp.where(lp.pinned, 0.0, g)
-    if factor is None:
-        factor = heading_factor(lp)
-    d = band_substitute(factor, _rows(-g))
-    up = uz[n_anchor:] + jnp.stack(d)
-    ok = jnp.all(jnp.isfinite(up), axis=0)
-    return jnp.where(ok, up, x0[2])
-
-
 @jax.custom_jvp
 def _implicit(x: Float[Array, "B N 3"], problems: Problem, weights: cost.Weights):
     """The identity on the solutions x*, with the implicit function theorem's tangent."""
@@ -695,83 +369,7 @@ def _implicit_jvp(primals, tangents):
     return x, jax.vmap(one)(x, problems, weights, d_problems, d_weights)
 
 
-class HeadingResult(NamedTuple):
-    """Per-lane outcome of ``solve_headings``."""
-
-    theta: Float[Array, "N L"]
-    value: Float[Array, "L"]  # f_theta, the heading terms' objective
-    grad_norm: Float[Array, "L"]
-    num_steps: Int[Array, "L"]
-    converged: Bool[Array, "L"]
-
-
-@_lanewise
-def solve_headings(
-    theta: Float[Array, "N L"],
-    lp: LaneProblem,
-    factor: BandFactor | None = None,
-    tol: float | None = None,
-    maxiter: int = HEADING_MAXITER,
-) -> HeadingResult:
-    """Minimise the heading terms f_theta from `theta`: Newton steps with the constant Q.
-
-    Each residual is wrap(a_i . theta - c_i), and wrap(u)^2 = min_k (u - 2 pi k)^2, so f_theta
-    lies below the quadratic q_k of the current wrap branch k everywhere and equals it at theta.
-    The Newton step lands on q_k's minimiser, where f_theta <= q_k(new) <= q_k(theta) =
-    f_theta(theta): every step descends without a line search or damping, and where the branch
-    does not change the step is exact. A lane stops, converged, once its gradient test holds or
-    the decrease a step predicts is below the round-off of f_theta (as the LM's working-precision
-    stop); it stops unconverged where a step does not lower f_theta.
-
-    Args:
-        theta: (N, L) start headings.
-        lp: lane problems.
-        factor: ``band_factor`` of Q (``heading_hessian``), computed here when None.
-        tol: gradient test ||g|| <= tol (1 + f_theta); ``default_tol`` when None.
-        maxiter: Newton steps at most.
-
-    Returns:
-        HeadingResult per lane.
-    """
-    tol = default_tol(theta.dtype) if tol is None else tol
-    if factor is None:
-        factor = heading_factor(lp)
-    _, f, g = heading_terms(theta, lp)
-
-    eps = jnp.finfo(theta.dtype).eps
-
-    def gtest(f, g):
-        return jnp.sqrt(jnp.sum(g**2, axis=0)) <= tol * (1.0 + f)
-
-    def body(c):
-        th, f, g, steps, done, conv = c
-        d = jnp.stack(band_substitute(factor, _rows(-g)))
-        tn = th + d
-        # working precision, as the LM's stop: the decrease the step can bring, g Q^-1 g / 2,
-        # is below the round-off of f, so f cannot resolve any further progress
-        flat = -0.5 * jnp.sum(g * d, axis=0) <= 16.0 * eps * (1.0 + f)
-        _, fn, gn = heading_terms(tn, lp)
-        take = ~done & jnp.isfinite(fn) & (fn <= f)
-        th = jnp.where(take, tn, th)
-        f, g = jnp.where(take, fn, f), jnp.where(take, gn, g)
-        now = gtest(f, g) | (flat & jnp.isfinite(fn))
-        conv = conv | (~done & now)
-        done = done | ~take | now
-        return th, f, g, steps + take.astype(jnp.int32), done, conv
-
-    def cond(c):
-        return jnp.any(~c[4]) & (jnp.max(c[3]) < maxiter)
-
-    # all lanes advance together until the last is done: 1 step for almost every lane, 4 at
-    # most on 4,096 real-log plans (gathering the few late lanes into a narrow loop saved about
-    # 0.2 us per plan and cost 0.7 s of compile time at N = 8)
-    zero = jnp.zeros(f.shape, jnp.int32)
-    start = gtest(f, g)
-    th, f, g, steps, _, conv = lax.while_loop(cond, body, (theta, f, g, zero, start, start))
-    return HeadingResult(th, f, jnp.sqrt(jnp.sum(g**2, axis=0)), steps, conv | gtest(f, g))
-
-
-@_lanewise
+@lanewise
 def solve_batch(
     x0: Float[Array, "B N 3"],
     problems: Problem,
