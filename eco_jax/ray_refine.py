@@ -79,8 +79,14 @@ def refine_with_ray(
 
     Raises:
         ValueError: ``num_workers`` or ``chunk_size`` below 1.
+        ImportError: ray is not installed (the ``ray`` extra).
     """
-    import ray
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError(
+            f"eco_jax.ray_refine.refine_with_ray needs the ray extra: pip install -e '.[ray]' ({e})"
+        ) from None
 
     if num_workers < 1:
         raise ValueError(f"num_workers must be >= 1, got {num_workers}")

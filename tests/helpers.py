@@ -70,3 +70,79 @@ def random_walk(n=6, seed=0, step=3.0, jitter=0.8):
     prev = np.concatenate([[[0.0, 0.0]], p[:-1]])
     th = np.arctan2(p[:, 1] - prev[:, 1], p[:, 0] - prev[:, 0]) + 0.05 * rng.standard_normal(n)
     return np.concatenate([p, th[:, None]], axis=-1)
+
+
+ARC_SPEEDS = (2.0, 3.0, 4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0, 25.0, 30.0, 35.0)  # m/s
+ARC_LAT_ACCELS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5)  # m/s^2
+
+
+def arc_grid(n=6, k=2, dt=0.5, speeds=ARC_SPEEDS, lat_accels=ARC_LAT_ACCELS, max_yaw_rate=0.95):
+    """Perfect constant-speed arcs with a consistent history (eco_jax issue 16): every
+    (speed, lateral acceleration) pair whose yaw rate a / v is feasible (<= `max_yaw_rate`),
+    passing through the current pose (0, 0, 0) with headings on the tangent.
+
+    Returns:
+        (plans (G, N, 3), history (G, K, 3), meta (G, 2) = (speed m/s, lat accel m/s^2)).
+    """
+    plans, hist, meta = [], [], []
+    for v in speeds:
+        for a in lat_accels:
+            w = a / v
+            if w > max_yaw_rate:
+                continue
+            plans.append(_arc_poses(v, w, dt * np.arange(1, n + 1)))
+            hist.append(_arc_poses(v, w, dt * np.arange(-k, 0)))
+            meta.append((v, a))
+    return np.array(plans), np.array(hist), np.array(meta)
+
+
+def _arc_poses(speed, yaw_rate, t):
+    if yaw_rate == 0:
+        return np.stack([speed * t, 0 * t, 0 * t], axis=-1)
+    r = speed / yaw_rate
+    return np.stack([r * np.sin(yaw_rate * t), r * (1 - np.cos(yaw_rate * t)), yaw_rate * t], -1)
+
+
+def not_real(like, *, mask: bool = False) -> dict:
+    """Versions of the array `like` that are not real numeric arrays (eco_jax issue 15), by case
+    name: each must raise a ValueError naming the argument. With `mask`, bool is allowed, so the
+    "bool" case is left out."""
+    x = np.asarray(like)
+    with_none = x.astype(object)
+    with_none.flat[0] = None
+    listed = x.tolist()
+    listed_none = x.astype(object)
+    listed_none.flat[-1] = None
+    cases = {
+        "object_none": with_none,
+        "object_numbers": x.astype(object),
+        "strings": x.astype(str),
+        "complex": x + 0j,
+        "bool": x.astype(bool),
+        "list_with_none": listed_none.tolist(),
+    }
+    if x.ndim >= 2 and x.shape[-2] >= 2:  # rows of equal length to make unequal
+        row = listed
+        for _ in range(x.ndim - 2):
+            row = row[-1]
+        row[-1] = row[-1][:-1]  # the last innermost row one value short: a ragged nested list
+        cases["ragged_list"] = listed
+    if mask:
+        del cases["bool"]
+    return cases
+
+
+NOT_REAL_SCALARS = {"string": "0.5", "none": None, "complex": 0.5j}  # for dt and other scalars
+
+
+def not_real_params(*, scalars: tuple = ("dt",), **arrays: dict) -> list:
+    """``pytest.param(name, value, id=name-case)`` for each argument's ``not_real`` cases, plus
+    ``NOT_REAL_SCALARS`` for each scalar argument named in `scalars`."""
+    import pytest
+
+    cases = {**arrays, **{s: NOT_REAL_SCALARS for s in scalars}}
+    return [
+        pytest.param(name, value, id=f"{name}-{case}")
+        for name, values in cases.items()
+        for case, value in values.items()
+    ]

@@ -206,3 +206,74 @@ def test_output_directory_manifest(tmp_path):
     assert not list((tmp_path / "o").glob(".part-*"))
     with pytest.raises(ValueError, match=r"different run \(differs in \['chunk_size'\]\)"):
         io.open_output(tmp_path / "o", {**m, "chunk_size": 8})
+
+
+# not a real numeric array (eco_jax issue 15): ValueError naming the column (and the file)
+_NOT_REAL_COLUMNS = [
+    pytest.param(name, case, value, id=f"{name}-{case}")
+    for name, like in (("plan", synthetic(4).plan), ("dt", np.full(4, 0.5)))
+    + (("history", synthetic(4).history), ("future", synthetic(4).future))
+    for case, value in helpers.not_real(like).items()
+    if case != "list_with_none" and case != "ragged_list"  # a dataset holds arrays
+]
+
+
+@pytest.mark.parametrize("name,case,value", _NOT_REAL_COLUMNS)
+def test_not_real_columns_raise_naming_the_column(name, case, value):
+    bad = synthetic(4)._replace(**{name: value})
+    with pytest.raises(ValueError, match=rf"^column '{name}': must be a real numeric array"):
+        dataset.check_dataset(bad)
+
+
+@pytest.mark.parametrize("name,case,value", _NOT_REAL_COLUMNS)
+def test_npz_reader_names_the_file_and_column(tmp_path, name, case, value):
+    good = synthetic(4)
+    cols = {n: getattr(good, n) for n in dataset.PLAN_COLUMNS if getattr(good, n) is not None}
+    cols[name] = value
+    path = tmp_path / "bad.npz"
+    np.savez(path, **cols)  # an object column is pickled; the reader refuses to unpickle it
+    for read in (io.read, io.PlanSource):
+        with pytest.raises(ValueError, match=rf"^{path}: column '{name}': "):
+            read(path)
+
+
+def test_ragged_plan_rows_must_be_real_numbers():
+    plan = np.empty(3, dtype=object)
+    plan[0], plan[1], plan[2] = np.ones((6, 3)), None, np.array([[1.0, "x", 2.0]] * 6)
+    bad = dataset.PlanDataset(plan=plan, dt=np.full(3, 0.5))
+    with pytest.raises(ValueError, match="^column 'plan': row 2: must be a real numeric array"):
+        dataset.check_dataset(bad)
+
+
+@pytest.mark.parametrize("fixed", [True, False])
+def test_parquet_reader_names_a_string_column(tmp_path, fixed):
+    typ = pa.list_(pa.list_(pa.string(), 3), 6) if fixed else pa.list_(pa.list_(pa.string()))
+    table = pa.table({"plan": pa.array([[["a", "b", "c"]] * 6] * 2, typ), "dt": [0.5, 0.5]})
+    pq.write_table(table, tmp_path / "s.parquet")
+    with pytest.raises(ValueError, match="column 'plan': values must be floating point"):
+        io.read(tmp_path / "s.parquet")
+
+
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("t", np.arange(5).astype(str)),
+        ("ego_pose", np.zeros((5, 3), complex)),
+        ("ego_pose", np.array([[None, 0.0, 0.0]] * 5)),
+        ("ego_valid", np.array(["yes"] * 5)),
+    ],
+)
+def test_log_reader_names_the_key(tmp_path, key, value):
+    cols = {"t": np.arange(5) * 0.1, "ego_pose": np.zeros((5, 3)), key: value}
+    np.savez(tmp_path / "log.npz", **cols)
+    with pytest.raises(ValueError, match=rf"log.npz: key '{key}'"):
+        io.load_log(tmp_path / "log.npz")
+
+
+def test_npz_datasets_need_no_pyarrow(ds, tmp_path, monkeypatch):
+    def no_pyarrow():
+        raise ImportError("Parquet needs pyarrow")
+
+    monkeypatch.setattr(io, "_pa", no_pyarrow)
+    io.write(tmp_path / "x.npz", ds)
+    _equal(io.read(tmp_path / "x.npz"), ds)

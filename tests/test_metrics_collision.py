@@ -138,3 +138,43 @@ def test_agent_boxes_from_log_match_numpy():
     # the recorded ego future rarely overlaps the recorded agents
     hits = np.asarray(waypoint_collisions(np.asarray(w.future), ab.boxes[:-1], ab.valid[:-1]))
     assert hits.mean() < 0.05
+
+
+# not a real numeric array (eco_jax issue 15): ValueError naming the argument
+_POSES = np.cumsum(np.full((6, 3), 0.5), axis=0)
+_AGENTS = np.tile([[10.0, 3.0, 0.0, 4.5, 2.0]], (6, 1, 1))  # (N, A = 1, 5)
+_VALID = np.ones((6, 1), bool)
+
+
+@pytest.mark.parametrize(
+    "name,value",
+    helpers.not_real_params(
+        poses=helpers.not_real(_POSES),
+        agent_boxes=helpers.not_real(_AGENTS),
+        agent_valid=helpers.not_real(_VALID, mask=True),
+        scalars=("ego_length", "ego_width"),
+    ),
+)
+def test_not_a_real_numeric_array_raises_naming_the_argument(name, value):
+    args = {"poses": _POSES, "agent_boxes": _AGENTS, "agent_valid": _VALID, name: value}
+    args.setdefault("ego_length", 4.0)
+    args.setdefault("ego_width", 1.8)
+    with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+        waypoint_collisions(**args)
+
+
+@pytest.mark.parametrize("case,value", helpers.not_real(_AGENTS[0]).items())
+def test_box_functions_name_their_argument(case, value):
+    with pytest.raises(ValueError, match="^boxes must be a real numeric"):
+        box_corners(value)
+    with pytest.raises(ValueError, match="^a must be a real numeric"):
+        boxes_overlap(value, _AGENTS[0])
+    with pytest.raises(ValueError, match="^b must be a real numeric"):
+        boxes_overlap(_AGENTS[0], value)
+
+
+def test_agent_boxes_from_log_names_the_log_array():
+    log = helpers.real_logs()[0]
+    bad = log._replace(agent_pose=log.agent_pose.astype(str))
+    with pytest.raises(ValueError, match="^agent_pose must be a real numeric"):
+        agent_boxes_from_log(bad, np.zeros(1), np.zeros((1, 3)), n=6, dt=0.5)

@@ -219,3 +219,35 @@ def test_recorded_futures_have_lower_deficit_than_emulated_plans():
     # measured on the 10 shared nuScenes scenes (stride 1 s, 175 windows): 0.0019 vs 0.62
     assert d_rec < 0.03
     assert d_emu > 10 * d_rec + 0.2
+
+
+# not a real numeric array (eco_jax issue 15): ValueError naming the argument
+_PLAN = np.cumsum(np.full((6, 3), 0.5), axis=0)
+_HIST = np.array([[-2.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+_NOT_REAL = helpers.not_real_params(
+    poses=helpers.not_real(_PLAN),
+    history=helpers.not_real(_HIST),
+    history_mask=helpers.not_real(np.ones(2, bool), mask=True),
+)
+
+
+@pytest.mark.parametrize("fn", [violations, deficit])
+@pytest.mark.parametrize("name,value", _NOT_REAL)
+def test_not_a_real_numeric_array_raises_naming_the_argument(fn, name, value):
+    args = {"poses": _PLAN, "history": _HIST, "history_mask": None, "dt": DT, name: value}
+    with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+        fn(args["poses"], args["history"], args["history_mask"], args["dt"])
+
+
+@pytest.mark.parametrize("case,value", helpers.not_real(_PLAN[None]).items())
+def test_mean_plan_and_profile_name_their_argument(case, value):
+    with pytest.raises(ValueError, match="^plans must be a real numeric"):
+        mean_plan(value)
+    if case != "bool":  # the profile takes a mask
+        with pytest.raises(ValueError, match="^viol_any must be a real numeric"):
+            violation_profile(value)
+
+
+def test_jitted_deficit_still_traces():
+    d = DEF(jnp.asarray(_PLAN), jnp.asarray(_HIST), None, DT, "paper")
+    assert float(d) == float(deficit(_PLAN, _HIST, None, DT))

@@ -6,7 +6,7 @@ import pytest
 
 from eco_jax.metrics import LIMITS, Limits, hugsim_comfort, scored_poses
 
-from .helpers import arc, random_walk
+from .helpers import arc, not_real, not_real_params, random_walk
 
 DT = 0.5
 COM = jax.jit(hugsim_comfort, static_argnames=("limits",))
@@ -123,3 +123,21 @@ def test_matches_numpy_reference(preset):
     np.testing.assert_array_equal(np.asarray(COM(plans.reshape(8, 8, 6, 3), preset)).ravel(), ref)
     # positions only: the plan's own headings are ignored
     np.testing.assert_array_equal(np.asarray(COM(plans[..., :2], preset)), ref)
+
+
+# not a real numeric array (eco_jax issue 15): ValueError naming the argument
+_PLAN = np.cumsum(np.full((6, 2), 1.0), axis=0)
+
+
+@pytest.mark.parametrize("name,value", not_real_params(plan=not_real(_PLAN)))
+def test_not_a_real_numeric_array_raises_naming_the_argument(name, value):
+    args = {"plan": _PLAN, "dt": DT, name: value}
+    with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+        hugsim_comfort(args["plan"], "hugsim", args["dt"])
+    if name == "plan":
+        with pytest.raises(ValueError, match="^plan must be a real numeric"):
+            scored_poses(value)
+
+
+def test_jitted_comfort_still_traces():
+    assert float(COM(jax.numpy.asarray(_PLAN), "hugsim")) == float(hugsim_comfort(_PLAN))

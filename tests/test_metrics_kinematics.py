@@ -7,7 +7,7 @@ import pytest
 
 from eco_jax.metrics import kinematics
 
-from .helpers import arc, random_walk
+from .helpers import arc, not_real, not_real_params, random_walk
 
 KIN = jax.jit(kinematics)  # one compiled program per shape (eager dispatch is slower here)
 
@@ -144,3 +144,20 @@ def test_order_table_matches_masks():
     for f, order in ORDER.items():
         first = int(np.argmax(np.asarray(getattr(k, f"valid_{order}"))))
         assert first == order, f
+
+
+# not a real numeric array (eco_jax issue 15): ValueError naming the argument
+_POSES = np.cumsum(np.full((7, 3), 0.1), axis=0)
+_NOT_REAL = not_real_params(poses=not_real(_POSES), valid=not_real(np.ones(7, bool), mask=True))
+
+
+@pytest.mark.parametrize("name,value", _NOT_REAL)
+def test_not_a_real_numeric_array_raises_naming_the_argument(name, value):
+    args = {"poses": _POSES, "dt": DT, "valid": None, name: value}
+    with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+        kinematics(args["poses"], args["dt"], args["valid"])
+
+
+def test_kinematics_still_traces_under_jit():
+    k = jax.jit(lambda p: kinematics(p, DT))(jnp.asarray(_POSES))
+    np.testing.assert_allclose(k.speed, kinematics(_POSES, DT).speed)

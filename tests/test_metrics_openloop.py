@@ -2,10 +2,12 @@
 
 import jax
 import numpy as np
+import pytest
 
+from eco_jax import metrics
 from eco_jax.metrics import ade, delta_ade, delta_fde, displacement, fde
 
-from .helpers import random_walk
+from .helpers import not_real, not_real_params, random_walk
 
 
 def test_hand_computed():
@@ -72,3 +74,39 @@ def test_summary_pairs_before_and_after():
     v = np.asarray(violations(raw, hist, mask, 0.5).any)
     np.testing.assert_allclose(s["profile_before"], v.mean(axis=0))
     assert s["deficit_before"] > s["deficit_after"]
+
+
+# not a real numeric array (eco_jax issue 15): ValueError naming the argument
+_GT = np.cumsum(np.full((6, 2), 1.0), axis=0)
+
+
+@pytest.mark.parametrize(
+    "name,value", not_real_params(pred=not_real(_GT), gt=not_real(_GT), scalars=())
+)
+def test_not_a_real_numeric_array_raises_naming_the_argument(name, value):
+    args = {"pred": _GT + 0.5, "gt": _GT, name: value}
+    for fn in (displacement, ade, fde):
+        with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+            fn(args["pred"], args["gt"])
+
+
+@pytest.mark.parametrize(
+    "name,value", not_real_params(refined=not_real(_GT), raw=not_real(_GT), scalars=())
+)
+def test_paired_changes_name_their_argument(name, value):
+    args = {"refined": _GT + 0.5, "raw": _GT + 1.0, name: value}
+    for fn in (delta_ade, delta_fde):
+        with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+            fn(args["refined"], args["raw"], _GT)
+
+
+@pytest.mark.parametrize(
+    "name,value",
+    not_real_params(
+        raw=not_real(_GT), refined=not_real(_GT), future=not_real(_GT), scalars=()
+    ),
+)
+def test_summary_names_its_argument(name, value):
+    args = {"raw": _GT + 1.0, "refined": _GT + 0.5, "future": _GT, name: value}
+    with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+        metrics.summary(args["raw"], args["refined"], None, None, args["future"], 0.5)

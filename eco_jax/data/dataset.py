@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from .. import emulate
+from .._types import check_real
 from .logs import windows_from_log
 
 FORMAT = "eco-plans/1"  # format tag written into every file
@@ -69,12 +70,20 @@ class PlanDataset(NamedTuple):
 def check_dataset(ds: PlanDataset) -> PlanDataset:
     """Check the columns' shapes and kinds; raise ValueError naming the bad column.
 
-    Row contents (NaN, wrong N) are not checked here: see ``row_problems``.
+    Row contents (NaN, wrong N) are not checked here: see ``row_problems``. Every array
+    column must be a real numeric array (``history_mask`` bool, ``sample`` / ``state_id``
+    integer), and so must each row of a ragged plan column (None for a missing row).
     """
     b = len(ds.plan)
     plan = ds.plan
     if plan.dtype != object and (plan.ndim != 3 or plan.shape[-1] not in (2, 3)):
         raise ValueError(f"column 'plan': must have shape (B, N, 2|3), got {plan.shape}")
+    if plan.dtype != object or plan.ndim != 1:  # only a 1-D object column is a ragged one
+        check_real(plan, "column 'plan':")
+    else:
+        for r, p in enumerate(plan):
+            if p is not None:
+                check_real(p, f"column 'plan': row {r}:")
     cols = {"dt": (ds.dt, 1), "sample": (ds.sample, 1), "state_id": (ds.state_id, 1)}
     cols.update({"history": (ds.history, 3), "history_mask": (ds.history_mask, 2)})
     cols["future"] = (ds.future, 3)
@@ -85,6 +94,8 @@ def check_dataset(ds: PlanDataset) -> PlanDataset:
             raise ValueError(
                 f"column {name!r}: must have {ndim} dims and {b} rows (as 'plan'), got {a.shape}"
             )
+        if name in ("dt", "history", "future"):
+            check_real(a, f"column {name!r}:")
     if ds.dt is None:
         raise ValueError("column 'dt': missing")
     if ds.history is not None and ds.history.shape[-1] != 3:

@@ -24,6 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .._types import check_real
 from .dataset import FORMAT, OUTPUT_COLUMNS, PLAN_COLUMNS, PlanDataset, check_dataset, row_problems
 
 SAMPLE_SCENES = ("scene-0061", "scene-0103", "scene-0655", "scene-0916")
@@ -42,6 +43,15 @@ class Log(NamedTuple):
     meta: dict
 
 
+def _npz_get(d, key: str, where: str) -> np.ndarray:
+    """``d[key]`` of an open npz; an object array (``allow_pickle=False`` refuses to read it)
+    is a ValueError naming `where`."""
+    try:
+        return d[key]
+    except ValueError as e:
+        raise ValueError(f"{where}: an object array, not a real numeric array ({e})") from None
+
+
 def load_log(path: str | Path) -> Log:
     """Read one log ``.npz``; raise ValueError naming the missing or malformed key."""
     path = Path(path)
@@ -49,18 +59,25 @@ def load_log(path: str | Path) -> Log:
         for key in ("t", "ego_pose"):
             if key not in d.files:
                 raise ValueError(f"{path}: missing key {key!r} (have {sorted(d.files)})")
-        t = np.asarray(d["t"], float)
-        ego = np.asarray(d["ego_pose"], float)
+
+        def arr(key, mask=False):
+            where = f"{path}: key {key!r}"
+            return check_real(_npz_get(d, key, where), where, mask=mask)
+
+        t = np.asarray(arr("t"), float)
+        ego = np.asarray(arr("ego_pose"), float)
         if t.ndim != 1 or ego.shape != (t.shape[0], 3):
             raise ValueError(
                 f"{path}: 't' must be (T,) and 'ego_pose' (T, 3), got {t.shape}, {ego.shape}"
             )
         T = t.shape[0]
-        valid = np.asarray(d["ego_valid"], bool) if "ego_valid" in d.files else np.ones(T, bool)
+        valid = np.ones(T, bool)
+        if "ego_valid" in d.files:
+            valid = np.asarray(arr("ego_valid", True), bool)
         if "agent_pose" in d.files:
-            ap = np.asarray(d["agent_pose"], float)
-            av = np.asarray(d["agent_valid"], bool)
-            asz = np.asarray(d["agent_size"], float)
+            ap = np.asarray(arr("agent_pose"), float)
+            av = np.asarray(arr("agent_valid", True), bool)
+            asz = np.asarray(arr("agent_size"), float)
         else:
             ap, av, asz = np.zeros((0, T, 3)), np.zeros((0, T), bool), np.zeros((0, 2))
         meta = json.loads(str(d["meta"])) if "meta" in d.files else {}
@@ -98,8 +115,10 @@ def _pa():
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
-    except ImportError as e:  # pragma: no cover - pyarrow is the `io` extra
-        raise ImportError("Parquet needs pyarrow: pip install 'eco-jax[io]'") from e
+    except ImportError as e:  # pragma: no cover - pyarrow is a core dependency
+        raise ImportError(
+            f"Parquet needs pyarrow, a dependency of eco-jax: pip install 'pyarrow>=14' ({e})"
+        ) from None
     return pa, pq
 
 
@@ -210,6 +229,9 @@ def table_to_dataset(table, *, default_dt: float | None = None) -> PlanDataset:
             or pa.types.is_fixed_size_list(t.value_type)
         ):
             raise ValueError(f"column 'plan': must be a list of waypoint lists, got type {t}")
+        leaf = t.value_type.value_type
+        if not (pa.types.is_floating(leaf) or pa.types.is_integer(leaf) or pa.types.is_null(leaf)):
+            raise ValueError(f"column 'plan': values must be floating point, got type {leaf}")
         plan = _ragged_plan(plan_arr, "plan")
     else:
         raise ValueError(f"column 'plan': must be a list of waypoint lists, got type {t}")
@@ -344,8 +366,9 @@ def _read_npz(path: Path) -> PlanDataset:
         for required in ("plan", "dt"):
             if required not in files:
                 raise ValueError(f"{path}: column {required!r}: missing (have {sorted(files)})")
-        cols = {name: np.asarray(d[name]) for name in PLAN_COLUMNS if name in files}
-        ids = {f[4:]: np.asarray(d[f]) for f in sorted(files) if f.startswith("ids/")}
+        get = lambda name: np.asarray(_npz_get(d, name, f"{path}: column {name!r}"))  # noqa: E731
+        cols = {name: get(name) for name in PLAN_COLUMNS if name in files}
+        ids = {f[4:]: get(f) for f in sorted(files) if f.startswith("ids/")}
     try:
         return check_dataset(PlanDataset(**cols, ids=ids))
     except ValueError as e:
@@ -384,10 +407,9 @@ def write(
     Raises:
         ValueError: naming the column whose shape or kind is wrong.
     """
-    _, pq = _pa()
     path = Path(path)
     ds = check_dataset(ds)
-    if path.suffix == ".npz":
+    if path.suffix == ".npz":  # numpy only: no pyarrow on this path
         cols = {n: getattr(ds, n) for n in PLAN_COLUMNS if getattr(ds, n) is not None}
         if ds.plan.dtype == object:
             raise ValueError("column 'plan': a ragged plan column needs Parquet, not .npz")

@@ -20,7 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .._types import Array, Bool, Float, ScalarLike
+from .._types import Array, Bool, Float, ScalarLike, check_real
 from ..frames import to_ego
 from ..trajectory import as_poses
 
@@ -49,7 +49,7 @@ def box_corners(boxes: Float[Array, "*batch 5"]) -> Float[Array, "*batch 4 2"]:
     Returns:
         (..., 4, 2) corners: front-left, rear-left, rear-right, front-right.
     """
-    boxes = jnp.asarray(boxes)
+    boxes = jnp.asarray(check_real(boxes, "boxes"))
     c, s = jnp.cos(boxes[..., 2]), jnp.sin(boxes[..., 2])
     hl, hw = 0.5 * boxes[..., 3], 0.5 * boxes[..., 4]
     lead = (1,) * (boxes.ndim - 1)  # explicit ranks (no implicit rank promotion)
@@ -79,7 +79,7 @@ def boxes_overlap(
     Returns:
         (...,) bool, True where the closed boxes intersect.
     """
-    a, b = jnp.asarray(a), jnp.asarray(b)
+    a, b = jnp.asarray(check_real(a, "a")), jnp.asarray(check_real(b, "b"))
     shape = jnp.broadcast_shapes(a.shape, b.shape)
     a, b = jnp.broadcast_to(a, shape), jnp.broadcast_to(b, shape)
     axes = jnp.concatenate([_axes(a), _axes(b)], axis=-2)  # (..., 4, 2)
@@ -93,7 +93,9 @@ def ego_boxes(
     poses: Float[Array, "*batch N d"], length: ScalarLike, width: ScalarLike
 ) -> Float[Array, "*batch N 5"]:
     """Ego footprints centred on the plan poses ((..., N, 2) plans get derived headings)."""
-    poses = as_poses(poses)
+    poses = as_poses(check_real(poses, "poses"))
+    check_real(length, "length")
+    check_real(width, "width")
     size = jnp.broadcast_to(jnp.asarray([length, width], poses.dtype), poses.shape[:-1] + (2,))
     return jnp.concatenate([poses, size], axis=-1)
 
@@ -117,10 +119,16 @@ def waypoint_collisions(
 
     Returns:
         (..., N) bool, True where waypoint i collides with at least one agent.
+
+    Raises:
+        ValueError: an argument is not a real numeric array (`agent_valid`: or bool), naming it.
     """
+    check_real(ego_length, "ego_length")
+    check_real(ego_width, "ego_width")
     ego = ego_boxes(poses, ego_length, ego_width)
-    agent_boxes = jnp.asarray(agent_boxes, ego.dtype)
-    hit = boxes_overlap(ego[..., None, :], agent_boxes) & jnp.asarray(agent_valid, bool)
+    agent_boxes = jnp.asarray(check_real(agent_boxes, "agent_boxes"), ego.dtype)
+    agent_valid = jnp.asarray(check_real(agent_valid, "agent_valid", mask=True), bool)
+    hit = boxes_overlap(ego[..., None, :], agent_boxes) & agent_valid
     return jnp.any(hit, axis=-1)
 
 
@@ -170,13 +178,17 @@ def agent_boxes_at(
 
     Returns:
         ``AgentBoxes`` with boxes (..., N, A, 5) and valid (..., N, A).
+
+    Raises:
+        ValueError: an argument is not a real numeric array (`agent_valid`: or bool), naming it.
     """
-    times = jnp.asarray(times)
-    agent_pose = jnp.asarray(agent_pose, times.dtype)
-    agent_size = jnp.asarray(agent_size, times.dtype)
-    agent_valid = jnp.asarray(agent_valid, bool)
-    t_now = jnp.asarray(t_now, times.dtype)
-    origin = jnp.asarray(origin, times.dtype)
+    times = jnp.asarray(check_real(times, "times"))
+    agent_pose = jnp.asarray(check_real(agent_pose, "agent_pose"), times.dtype)
+    agent_size = jnp.asarray(check_real(agent_size, "agent_size"), times.dtype)
+    agent_valid = jnp.asarray(check_real(agent_valid, "agent_valid", mask=True), bool)
+    t_now = jnp.asarray(check_real(t_now, "t_now"), times.dtype)
+    origin = jnp.asarray(check_real(origin, "origin"), times.dtype)
+    check_real(dt, "dt")
     batch = t_now.shape
     flat_t, flat_o = t_now.reshape(-1), origin.reshape(-1, 3)
     one = jax.vmap(

@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .._types import Array, Bool, Float, ScalarLike
+from .._types import Array, Bool, Float, ScalarLike, check_real
 from ..trajectory import DEFAULT_DT, as_poses, wrap
 from .kinematics import Kinematics, kinematics
 
@@ -126,6 +126,15 @@ def limit_violations(kin: Kinematics, limits: Limits) -> Violations:
     return Violations(any_, yaw_rate, yaw_accel, lon_accel, jerk, lat_accel, jerk_magnitude)
 
 
+def _check_plan_args(poses, history, history_mask, dt):
+    """The kinds of ``violations`` / ``deficit``'s arguments (ValueError naming the bad one)."""
+    poses = check_real(poses, "poses")
+    history = None if history is None else check_real(history, "history")
+    if history_mask is not None:
+        history_mask = check_real(history_mask, "history_mask", mask=True)
+    return poses, history, history_mask, check_real(dt, "dt")
+
+
 def _sequence(poses, history, history_mask):
     """The sequence (history, h_0, plan) and its mask, broadcast to the plan's batch shape."""
     batch, n = poses.shape[:-2], poses.shape[-2]
@@ -166,7 +175,12 @@ def violations(
 
     Returns:
         ``Violations``: (..., N) bool per limit and their OR in ``any``.
+
+    Raises:
+        ValueError: an array argument is not a real numeric array (the mask: or bool), or
+            `limits` is unknown; naming it.
     """
+    poses, history, history_mask, dt = _check_plan_args(poses, history, history_mask, dt)
     poses = as_poses(poses)
     seq, valid = _sequence(poses, history, history_mask)
     viol = limit_violations(kinematics(seq, dt, valid), limits_preset(limits))
@@ -188,7 +202,11 @@ def deficit(
 
     Returns:
         (...,) fraction in [0, 1], in the plan's floating dtype.
+
+    Raises:
+        ValueError: as ``violations``.
     """
+    poses, history, history_mask, dt = _check_plan_args(poses, history, history_mask, dt)
     poses = as_poses(poses)
     viol = violations(poses, history, history_mask, dt, limits)
     return jnp.mean(viol.any, axis=-1).astype(poses.dtype)
@@ -203,7 +221,7 @@ def violation_profile(viol_any: Bool[Array, "*batch N"]) -> Float[Array, "N"]:
     Returns:
         (N,) fraction of plans whose waypoint i violates a limit (default floating dtype).
     """
-    viol_any = jnp.asarray(viol_any, bool)
+    viol_any = jnp.asarray(check_real(viol_any, "viol_any", mask=True), bool)
     n = viol_any.shape[-1]
     return jnp.mean(viol_any.reshape(-1, n), axis=0)
 
@@ -220,7 +238,7 @@ def mean_plan(plans: Float[Array, "*batch S N d"], axis: int = -3) -> Float[Arra
     Returns:
         The mean plan, `plans` without the sample axis.
     """
-    plans = jnp.asarray(plans)
+    plans = jnp.asarray(check_real(plans, "plans"))
     pos = jnp.mean(plans[..., :2], axis=axis)
     if plans.shape[-1] == 2:
         return pos

@@ -11,7 +11,7 @@ Sources: see ``metrics.deficit``, ``metrics.hugsim`` and ``metrics.openloop`` (e
 
 import numpy as np
 
-from .._types import Array, Bool, Float, ScalarLike
+from .._types import Array, Bool, Float, ScalarLike, check_real
 from .deficit import Limits, deficit, violation_profile, violations
 from .hugsim import hugsim_comfort
 from .openloop import ade, delta_ade, delta_fde, fde
@@ -43,7 +43,15 @@ def summary(
         dict of Python floats (``deficit_before``, ``deficit_after``, ``com_before``,
         ``com_after``, ``ade_before``, ``ade_after``, ``fde_before``, ``fde_after``, ``dade``,
         ``dfde``, ``plans``) and (N,) numpy arrays (``profile_before``, ``profile_after``).
+
+    Raises:
+        ValueError: an array argument is not a real numeric array (the mask: or bool), naming it.
     """
+    raw, refined = check_real(raw, "raw"), check_real(refined, "refined")
+    future = check_real(future, "future")
+    history = None if history is None else check_real(history, "history")
+    if history_mask is not None:
+        history_mask = check_real(history_mask, "history_mask", mask=True)
     out = {"plans": int(np.prod(np.shape(raw)[:-2], dtype=int))}
     for tag, plans in (("before", raw), ("after", refined)):
         v = violations(plans, history, history_mask, dt, limits)

@@ -21,7 +21,7 @@ COM = 0 although its own yaw rate is within 0.95 rad/s.
 
 import jax.numpy as jnp
 
-from .._types import Array, Float, ScalarLike
+from .._types import Array, Float, ScalarLike, check_real
 from .deficit import Limits, limit_violations, limits_preset
 from .kinematics import kinematics
 
@@ -39,7 +39,7 @@ def scored_poses(plan: Float[Array, "*batch N d"]) -> Float[Array, "*batch N 3"]
     Returns:
         (..., N, 3) scored poses s_0 .. s_{N-1} (x, y, theta).
     """
-    p = jnp.asarray(plan)[..., :2]
+    p = jnp.asarray(check_real(plan, "plan"))[..., :2]
     chord = p[..., 1:, :] - p[..., :-1, :]
     phi = jnp.arctan2(chord[..., 1], chord[..., 0])  # (..., N-1); atan2(0, 0) = 0
     pos = jnp.concatenate([jnp.zeros_like(p[..., :1, :]), p[..., :-1, :]], axis=-2)
@@ -66,8 +66,12 @@ def hugsim_comfort(
 
     Returns:
         (...,) 1.0 or 0.0 in the plan's floating dtype.
+
+    Raises:
+        ValueError: `plan` or `dt` is not a real numeric array, or `limits` is unknown.
     """
-    plan = jnp.asarray(plan)
+    plan = jnp.asarray(check_real(plan, "plan"))
+    check_real(dt, "dt")
     batch, n = plan.shape[:-2], plan.shape[-2]
     dtype = plan.dtype if jnp.issubdtype(plan.dtype, jnp.floating) else jnp.result_type(float)
     if n < MIN_SCORED:  # n scored poses; static shape, so a Python branch

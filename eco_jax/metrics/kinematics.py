@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from .._types import Array, Bool, Float, ScalarLike
+from .._types import Array, Bool, Float, ScalarLike, check_real
 from ..trajectory import wrap
 
 
@@ -94,10 +94,15 @@ def kinematics(
     Returns:
         ``Kinematics`` with full-length (..., L) fields, index i belonging to pose q_i; entries
         whose stencil needs a missing pose (or one before q_0) are 0 and masked False.
+
+    Raises:
+        ValueError: an argument is not a real numeric array (``valid``: or bool), naming it.
     """
-    poses = jnp.asarray(poses)
+    poses = jnp.asarray(check_real(poses, "poses"))
+    check_real(dt, "dt")
     if valid is None:
         valid = jnp.ones(poses.shape[:-1], bool)
+    valid = check_real(valid, "valid", mask=True)
     valid = jnp.broadcast_to(jnp.asarray(valid, bool), poses.shape[:-1])
     p, theta = poses[..., :2], poses[..., 2]
     prev_p = jnp.concatenate([p[..., :1, :], p[..., :-1, :]], axis=-2)

@@ -14,7 +14,7 @@ prediction, NAVSIM's open-loop metrics); the paired dADE / dFDE of the ECO paper
 
 import jax.numpy as jnp
 
-from .._types import Array, Float
+from .._types import Array, Float, check_real
 
 
 def displacement(
@@ -28,8 +28,13 @@ def displacement(
 
     Returns:
         (..., N) errors, metres.
+
+    Raises:
+        ValueError: `pred` or `gt` is not a real numeric array (naming it); ``ade``, ``fde``
+            and the paired changes raise the same.
     """
-    pred, gt = jnp.asarray(pred)[..., :2], jnp.asarray(gt)[..., :2]
+    pred = jnp.asarray(check_real(pred, "pred"))[..., :2]
+    gt = jnp.asarray(check_real(gt, "gt"))[..., :2]
     shape = jnp.broadcast_shapes(pred.shape, gt.shape)
     d = jnp.broadcast_to(pred, shape) - jnp.broadcast_to(gt, shape)
     sq = jnp.sum(d**2, axis=-1)
@@ -53,6 +58,7 @@ def delta_ade(
     gt: Float[Array, "*batch N d"],
 ) -> Float[Array, "*batch"]:
     """Paired ADE change ADE(refined, gt) - ADE(raw, gt), metres (negative = closer to gt)."""
+    refined, raw = check_real(refined, "refined"), check_real(raw, "raw")
     return ade(refined, gt) - ade(raw, gt)
 
 
@@ -62,4 +68,5 @@ def delta_fde(
     gt: Float[Array, "*batch N d"],
 ) -> Float[Array, "*batch"]:
     """Paired FDE change FDE(refined, gt) - FDE(raw, gt), metres (negative = closer to gt)."""
+    refined, raw = check_real(refined, "refined"), check_real(raw, "raw")
     return fde(refined, gt) - fde(raw, gt)
