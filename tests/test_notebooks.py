@@ -1,6 +1,6 @@
-"""The notebooks execute top to bottom, and ``figures.make_figures`` writes non-empty PNGs.
+"""The notebooks execute top to bottom (``tests/test_figures.py`` checks ``eco-jax figures``).
 
-Both need the ``notebooks`` extra (matplotlib, nbclient, nbformat, ipykernel) and skip without
+They need the ``notebooks`` extra (matplotlib, nbclient, nbformat, ipykernel) and skip without
 it. They are slow (each notebook compiles ECO and runs it on the bundled sample) and run once,
 under ``--dtype float64`` (the notebooks set x64 themselves).
 """
@@ -11,7 +11,6 @@ import pytest
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 CELL_TIMEOUT = 300  # s, per cell (a notebook takes well under a minute on an idle 2-core machine)
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def test_every_notebook_is_listed():
@@ -42,18 +41,3 @@ def test_notebook_executes(path, x64, tmp_path):
         o for c in book.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})
     ]
     assert images, "a notebook draws at least one figure"
-
-
-@pytest.mark.slow
-def test_make_figures_quick_writes_pngs(x64, tmp_path):
-    pytest.importorskip("matplotlib")
-    from eco_jax import figures
-
-    paths = figures.make_figures(tmp_path / "figs", quick=True)
-    names = {p.name for p in paths}
-    assert {"quickstart_plans.png", "where_errors_arise.png", "weight_sweep.png"} <= names
-    assert len(paths) == 8
-    for p in paths:
-        assert p.parent == tmp_path / "figs"
-        data = p.read_bytes()
-        assert data.startswith(PNG_MAGIC) and len(data) > 10_000, p
