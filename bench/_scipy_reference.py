@@ -12,6 +12,9 @@ Notation
         gate: |c_i| > 0.5 and both segments longer than 0.1 m
     D = sum_i ||p_i - p0_i||^2 + wrap(theta_i - theta0_i)^2
     J = w_s S + w_c C + w_d D
+    turn="scaled" (eco_jax issue 16) replaces C by sum (f(|a_i|) f(|b_i|) (|phi_i| / dt -
+        0.95))^2 where the implied yaw rate exceeds 0.95 rad/s, phi_i the angle from chord
+        a = p_i - p_{i-1} to chord b = p_{i+1} - p_i, f(l) = l^4 / (l^4 + 0.2^4)
 """
 
 import numpy as np
@@ -19,13 +22,15 @@ import scipy.optimize
 
 C0 = 0.5  # m^2
 L0 = 0.1  # m
+W0 = 0.95  # rad/s, turn="scaled"
+L1 = 0.2  # m, turn="scaled": the chord length where the penalty is half faded out
 
 
 def _wrap(a):
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def objective_and_grad(z, valid, ref, n_anchor, weights):
+def objective_and_grad(z, valid, ref, n_anchor, weights, turn="paper", dt=0.5):
     """J and dJ/dz for the full extended trajectory z (M, 3)."""
     w_s, w_c, w_d = weights
     g = np.zeros_like(z)
@@ -41,13 +46,30 @@ def objective_and_grad(z, valid, ref, n_anchor, weights):
     a = z[1:-1, :2] - z[:-2, :2]
     b = z[2:, :2] - z[1:-1, :2]
     cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    e = np.abs(cross) - C0
-    gate = tri & (e > 0) & (np.sum(a**2, 1) > L0**2) & (np.sum(b**2, 1) > L0**2)
-    e = np.where(gate, e, 0.0)
+    aa, bb = np.sum(a**2, 1), np.sum(b**2, 1)
+    long = tri & (aa > L0**2) & (bb > L0**2)
+    if turn == "scaled":
+        ok = tri & (aa > 0) & (bb > 0)
+        phi = np.arctan2(cross, np.sum(a * b, 1))
+        h = np.where(ok & (np.abs(phi) / dt > W0), np.abs(phi) / dt - W0, 0.0)
+        fa, fb = aa**2 / (aa**2 + L1**4), bb**2 / (bb**2 + L1**4)
+        e = fa * fb * h
+        coef = 2.0 * w_c * e
+        sg = np.sign(phi) / dt
+        ha = np.stack([a[:, 1], -a[:, 0]], 1) * (sg / np.where(ok, aa, 1.0))[:, None]
+        hb = np.stack([-b[:, 1], b[:, 0]], 1) * (sg / np.where(ok, bb, 1.0))[:, None]
+        ga = (4.0 * aa * L1**4 / (aa**2 + L1**4) ** 2)[:, None] * a
+        gb = (4.0 * bb * L1**4 / (bb**2 + L1**4) ** 2)[:, None] * b
+        da = (coef * fb)[:, None] * (ga * h[:, None] + fa[:, None] * ha)
+        db = (coef * fa)[:, None] * (gb * h[:, None] + fb[:, None] * hb)
+    else:
+        e = np.abs(cross) - C0
+        gate = long & (e > 0)
+        e = np.where(gate, e, 0.0)
+        coef = 2.0 * w_c * e * np.sign(cross)
+        da = coef[:, None] * np.stack([b[:, 1], -b[:, 0]], 1)
+        db = coef[:, None] * np.stack([-a[:, 1], a[:, 0]], 1)
     c = np.sum(e**2)
-    coef = 2.0 * w_c * e * np.sign(cross)
-    da = coef[:, None] * np.stack([b[:, 1], -b[:, 0]], 1)
-    db = coef[:, None] * np.stack([-a[:, 1], a[:, 0]], 1)
     g[1:-1, :2] += da - db
     g[:-2, :2] -= da
     g[2:, :2] += db
@@ -58,7 +80,16 @@ def objective_and_grad(z, valid, ref, n_anchor, weights):
     return w_s * s + w_c * c + w_d * d, g
 
 
-def solve(ref, history, history_mask, weights=(3.0, 8.0, 0.05), gtol=1e-5, maxiter=15000):
+def solve(
+    ref,
+    history,
+    history_mask,
+    weights=(3.0, 8.0, 0.05),
+    gtol=1e-5,
+    maxiter=15000,
+    turn="paper",
+    dt=0.5,
+):
     """Refine one plan with scipy L-BFGS-B (history start, pinned end).
 
     Args:
@@ -68,6 +99,7 @@ def solve(ref, history, history_mask, weights=(3.0, 8.0, 0.05), gtol=1e-5, maxit
         weights: (w_s, w_c, w_d).
         gtol: scipy's ``gtol`` (projected gradient, inf-norm); ``ftol`` keeps its default.
         maxiter: iteration cap.
+        turn: "paper" (the published C) or "scaled" (the implied yaw-rate hinge, period dt).
 
     Returns:
         (x, J, iterations): the refined plan (N, 3), its objective and scipy's iteration count.
@@ -81,7 +113,7 @@ def solve(ref, history, history_mask, weights=(3.0, 8.0, 0.05), gtol=1e-5, maxit
 
     def fun(v):
         z[na : na + n - 1] = v.reshape(n - 1, 3)
-        j, g = objective_and_grad(z, valid, ref, na, weights)
+        j, g = objective_and_grad(z, valid, ref, na, weights, turn, dt)
         return j, g[na : na + n - 1].ravel()
 
     res = scipy.optimize.minimize(
@@ -94,4 +126,4 @@ def solve(ref, history, history_mask, weights=(3.0, 8.0, 0.05), gtol=1e-5, maxit
     x = ref.copy()
     x[:-1] = res.x.reshape(n - 1, 3)
     z[na : na + n - 1] = x[:-1]
-    return x, float(objective_and_grad(z, valid, ref, na, weights)[0]), int(res.nit)
+    return x, float(objective_and_grad(z, valid, ref, na, weights, turn, dt)[0]), int(res.nit)

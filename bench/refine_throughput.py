@@ -12,7 +12,9 @@ thread; timed on the first ``--scipy-plans`` plans and extrapolated per plan), t
 objective agreement on those plans: the fraction with eco objective <= scipy's + rtol |scipy's|
 (rtol 1e-6 in float64, 1e-4 in float32, the float32 tolerance of the solvers). The B = 1 row is
 the closed-loop latency: one plan per call, the median of 3 passes over the first 20 plans after
-one warm-up pass, against the median scipy time of the same 20 plans.
+one warm-up pass, against the median scipy time of the same 20 plans. Every row is run for each
+turn-penalty variant of ``--turns`` (default "paper" and "scaled", eco_jax issue 16), each
+against scipy on the same variant of the objective.
 """
 
 import os
@@ -59,24 +61,24 @@ def load_plans(n: int, b: int, seed: int = 0):
     return plans[perm], h[perm % len(f)], m[perm % len(f)]
 
 
-def time_refine(plans, hist, mask, solver, dtype, repeats):
+def time_refine(plans, hist, mask, solver, dtype, repeats, turn="paper"):
     t0 = time.perf_counter()
-    res = eco.refine(plans, hist, mask, solver=solver, dtype=dtype)
+    res = eco.refine(plans, hist, mask, solver=solver, dtype=dtype, turn=turn)
     first = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = eco.refine(plans, hist, mask, solver=solver, dtype=dtype)
+        res = eco.refine(plans, hist, mask, solver=solver, dtype=dtype, turn=turn)
         times.append(time.perf_counter() - t0)
     warm = float(np.median(times))
     return res, max(first - warm, 0.0), warm
 
 
-def scipy_reference(plans, hist, mask):
+def scipy_reference(plans, hist, mask, turn="paper"):
     out, times = [], []
     for i in range(len(plans)):
         t0 = time.perf_counter()
-        out.append(_scipy_reference.solve(plans[i], hist[i], mask[i]))
+        out.append(_scipy_reference.solve(plans[i], hist[i], mask[i], turn=turn))
         times.append(time.perf_counter() - t0)
     j = np.array([o[1] for o in out])
     it = np.array([o[2] for o in out])
@@ -111,6 +113,7 @@ def main(argv=None) -> int:
     p.add_argument("--ns", type=int, nargs="*", default=[6, 8])
     p.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
     p.add_argument("--scipy-plans", type=int, default=100)
+    p.add_argument("--turns", nargs="*", default=["paper", "scaled"], help="turn variants")
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.ns, args.dtypes, args.scipy_plans = [1, 256], [6], ["float64"], 20
@@ -122,18 +125,18 @@ def main(argv=None) -> int:
         f" {args.scipy_plans} plans of each N (per-plan time extrapolated); ratio = scipy / eco"
     )
     head = (
-        "| B | N | dtype | compile s | us/plan | plans/s | iters med/max | scipy ms/plan "
+        "| turn | B | N | dtype | compile s | us/plan | plans/s | iters med/max | scipy ms/plan "
         "| ratio | agree |"
     )
     print(head)
-    print("|" + "---|" * 10)
-    for n in args.ns:
+    print("|" + "---|" * 11)
+    for n, turn in ((n, t) for n in args.ns for t in args.turns):
         plans, hist, mask = load_plans(n, max(args.sizes))
         k = min(args.scipy_plans, len(plans))
-        j_ref, it_ref, t_ref = scipy_reference(plans[:k], hist[:k], mask[:k])
+        j_ref, it_ref, t_ref = scipy_reference(plans[:k], hist[:k], mask[:k], turn)
         scipy_ms = float(np.mean(t_ref)) * 1e3
         print(
-            f"| scipy | {n} | float64 | - | {scipy_ms * 1e3:.0f} | {1e3 / scipy_ms:.0f} "
+            f"| {turn} | scipy | {n} | float64 | - | {scipy_ms * 1e3:.0f} | {1e3 / scipy_ms:.0f} "
             f"| {np.median(it_ref):.0f}/{it_ref.max()} | {scipy_ms:.2f} | 1 | - |",
             flush=True,
         )
@@ -141,20 +144,27 @@ def main(argv=None) -> int:
             rtol = 1e-6 if dtype == "float64" else 1e-4
             for b in args.sizes:
                 if b == 1:  # warm latency: one plan per call, the closed-loop use
-                    res, comp, _ = time_refine(plans[:1], hist[:1], mask[:1], args.solver, dtype, 1)
+                    res, comp, _ = time_refine(
+                        plans[:1], hist[:1], mask[:1], args.solver, dtype, 1, turn
+                    )
                     lat, m = [], min(20, k)
                     for r in range(4):  # the first pass warms up; then 3 passes over m plans
                         for i in range(m):
                             t0 = time.perf_counter()
-                            eco.refine(plans[i], hist[i], mask[i], solver=args.solver, dtype=dtype)
+                            eco.refine(
+                                plans[i], hist[i], mask[i], solver=args.solver, dtype=dtype,
+                                turn=turn,
+                            )  # fmt: skip
                             if r:
                                 lat.append(time.perf_counter() - t0)
                     warm = float(np.median(lat))
                     ref_one = float(np.median(t_ref[:m]))
-                    res = eco.refine(plans[:k], hist[:k], mask[:k], solver=args.solver, dtype=dtype)
+                    res = eco.refine(
+                        plans[:k], hist[:k], mask[:k], solver=args.solver, dtype=dtype, turn=turn
+                    )
                     agree = np.mean(res.objective <= j_ref + rtol * np.abs(j_ref))
                     print(
-                        f"| 1 (latency) | {n} | {dtype} | {comp:.1f} | {warm * 1e6:.0f} "
+                        f"| {turn} | 1 (latency) | {n} | {dtype} | {comp:.1f} | {warm * 1e6:.0f} "
                         f"| {1 / warm:.0f} | {np.median(res.iterations):.0f}/"
                         f"{res.iterations.max()} | {ref_one * 1e3:.2f} | {ref_one / warm:.1f} "
                         f"| {agree * 100:.1f}% |",
@@ -163,15 +173,16 @@ def main(argv=None) -> int:
                     continue
                 repeats = 3 if b <= 4096 else 1
                 res, comp, warm = time_refine(
-                    plans[:b], hist[:b], mask[:b], args.solver, dtype, repeats
+                    plans[:b], hist[:b], mask[:b], args.solver, dtype, repeats, turn
                 )
                 per = warm / b
                 kk = min(k, b)
                 obj = res.objective[:kk]
                 agree = np.mean(obj <= j_ref[:kk] + rtol * np.abs(j_ref[:kk]))
                 print(
-                    f"| {b} | {n} | {dtype} | {comp:.1f} | {per * 1e6:.1f} | {1 / per:.0f} "
-                    f"| {np.median(res.iterations):.0f}/{res.iterations.max()} | {scipy_ms:.2f} "
+                    f"| {turn} | {b} | {n} | {dtype} | {comp:.1f} | {per * 1e6:.1f} "
+                    f"| {1 / per:.0f} | {np.median(res.iterations):.0f}/{res.iterations.max()} "
+                    f"| {scipy_ms:.2f} "
                     f"| {scipy_ms * 1e-3 / per:.0f} | {agree * 100:.1f}% |",
                     flush=True,
                 )

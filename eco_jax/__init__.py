@@ -27,6 +27,7 @@ from .metrics import kinematics as kinematics
 from .metrics import violations as violations
 from .metrics import waypoint_collisions as waypoint_collisions
 from .refine import CONVERGED as CONVERGED
+from .refine import HARMFUL as HARMFUL
 from .refine import MAX_STEPS as MAX_STEPS
 from .refine import NONFINITE as NONFINITE
 from .refine import WORSE as WORSE
@@ -54,6 +55,7 @@ __all__ = [
     "metrics",
     "DEFAULT_DT",
     "CONVERGED",
+    "HARMFUL",
     "MAX_STEPS",
     "NONFINITE",
     "WORSE",

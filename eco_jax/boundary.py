@@ -15,13 +15,17 @@ shapes, so they can be mixed in one vmapped batch:
 
 A pinned row is enforced by substitution (``apply_pins``), so it is exact; ``pin_penalty`` adds
 0.5 ||x - x0||^2 on pinned rows so the Hessian stays regular there (implicit differentiation).
+
+The waypoint period dt (seconds) travels in the Problem as data (a pytree leaf, never static):
+the paper's objective is geometric and ignores it; the scale-aware turn penalty
+(``cost``, ``turn="scaled"``) reads it.
 """
 
 from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ._types import Array, Bool, Float, Scalar
+from ._types import Array, Bool, Float, Scalar, ScalarLike
 
 STARTS = ("history", "first_waypoint")
 ENDS = ("pinned", "free")
@@ -42,12 +46,15 @@ class Problem(NamedTuple):
         anchor: (A, 3) anchored poses, oldest first, h_0 last; A = K + 1.
         anchor_valid: (A,) bool, True where the anchored row exists and is used.
         pinned: (N,) bool, True where the plan row is held at `ref`.
+        dt: () waypoint period, seconds, or None where no period is known (the paper's
+            objective does not use it; ``cost`` with ``turn="scaled"`` needs it).
     """
 
     ref: Float[Array, "N 3"]
     anchor: Float[Array, "A 3"]
     anchor_valid: Bool[Array, "A"]
     pinned: Bool[Array, "N"]
+    dt: Float[Array, ""] | None = None
 
 
 def check_boundary(boundary: Boundary) -> Boundary:
@@ -89,6 +96,8 @@ def make_problem(
     history: Float[Array, "K 3"] | None,
     history_mask: Bool[Array, "K"] | None,
     boundary: Boundary,
+    *,
+    dt: ScalarLike | None = None,
 ) -> Problem:
     """Assemble one Problem; the current pose h_0 = (0, 0, 0) is appended to the history.
 
@@ -100,6 +109,7 @@ def make_problem(
         history: (K, 3) executed poses, oldest first, ego frame; None for K = 0.
         history_mask: (K,) bool or None (all present).
         boundary: the spec.
+        dt: waypoint period, seconds (a leaf of the Problem, in the plan's dtype), or None.
 
     Returns:
         The Problem pytree.
@@ -111,7 +121,9 @@ def make_problem(
     anchor_valid, pinned = boundary_masks(ref.shape[0], history.shape[0], history_mask, boundary)
     anchor = jnp.concatenate([history, jnp.zeros((1, 3), ref.dtype)], axis=0)
     anchor = jnp.where(anchor_valid[:, None], anchor, jnp.zeros_like(anchor))
-    return Problem(ref=ref, anchor=anchor, anchor_valid=anchor_valid, pinned=pinned)
+    if dt is not None:
+        dt = jnp.asarray(dt, ref.dtype)
+    return Problem(ref=ref, anchor=anchor, anchor_valid=anchor_valid, pinned=pinned, dt=dt)
 
 
 def apply_pins(x: Float[Array, "N 3"], problem: Problem) -> Float[Array, "N 3"]:

@@ -7,9 +7,14 @@ in the batch,
 
 (see ``cost``), started at the policy's plan x0. A solve that ends non-finite or above its starting
 objective is reverted: the plan comes back unmodified, ``converged`` False, ``status`` says why.
+``turn`` picks the turn-penalty variant of the objective ("paper", "scaled", "none"; ``cost``).
+With ``guard="deficit"`` a refined plan whose kinematic deficit (``metrics.deficit`` at `limits`
+and `dt`, history included) is above the input's is reverted too (``status`` HARMFUL), inside
+the same compiled call.
 """
 
 import contextlib
+import functools
 import math
 from typing import NamedTuple
 
@@ -18,8 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import cost
-from ._types import ArrayLike
+from ._types import ArrayLike, check_real
 from .boundary import Boundary, check_boundary, make_problem
+from .metrics.deficit import Limits, deficit, limits_preset
 from .solvers import gauss_newton, lbfgs, lm_lanes
 from .trajectory import DEFAULT_DT, as_poses
 
@@ -28,7 +34,9 @@ CONVERGED = 0  # the solver's stopping test was met
 MAX_STEPS = 1  # iteration cap reached; the (improved) plan is kept
 NONFINITE = 2  # the solve produced a non-finite value: plan reverted to the input
 WORSE = 3  # the solve ended above the starting objective: plan reverted to the input
-STATUS_NAMES = ("converged", "max_steps", "nonfinite", "worse")
+HARMFUL = 4  # guard="deficit": the refined plan's deficit rose above the input's: reverted
+STATUS_NAMES = ("converged", "max_steps", "nonfinite", "worse", "harmful")
+GUARDS = (None, "deficit")  # refine(guard=...)
 
 
 class RefineResult(NamedTuple):
@@ -41,7 +49,7 @@ class RefineResult(NamedTuple):
         initial_objective: (...,) J of the input plan.
         iterations: (...,) int solver iterations.
         converged: (...,) bool, True when the solver converged and the result was kept.
-        status: (...,) int, one of CONVERGED, MAX_STEPS, NONFINITE, WORSE.
+        status: (...,) int, one of CONVERGED, MAX_STEPS, NONFINITE, WORSE, HARMFUL.
     """
 
     plan: ArrayLike
@@ -61,10 +69,10 @@ class RefineResult(NamedTuple):
 QUEUE_MIN_BATCH = 1
 
 
-def _finish(ref, problem, weights, res):
+def _finish(ref, problem, weights, res, turn="paper"):
     """Keep the solve only when finite and not worse than the input; status codes."""
-    j0 = cost.eco_objective(ref, problem, weights)
-    j1 = cost.eco_objective(res.x, problem, weights)
+    j0 = cost.eco_objective(ref, problem, weights, turn=turn)
+    j1 = cost.eco_objective(res.x, problem, weights, turn=turn)
     finite = jnp.isfinite(j1) & jnp.all(jnp.isfinite(res.x))
     better = j1 <= j0
     keep = finite & better
@@ -77,21 +85,45 @@ def _finish(ref, problem, weights, res):
     return x, jnp.where(keep, j1, j0), j0, res.num_steps, keep & res.converged, status
 
 
-def _solve_one(ref, history, history_mask, weights, *, boundary, config):
-    problem = make_problem(ref, history, history_mask, boundary)
+def _solve_one(ref, history, history_mask, weights, dt, *, boundary, config, turn):
+    problem = make_problem(ref, history, history_mask, boundary, dt=dt)
     match config:
         case gauss_newton.GaussNewtonConfig():
-            res = gauss_newton.solve(ref, problem, weights, config)
+            res = gauss_newton.solve(ref, problem, weights, config, turn=turn)
         case lbfgs.LbfgsConfig():
-            res = lbfgs.solve(ref, problem, weights, config)
-    return _finish(ref, problem, weights, res)
+            res = lbfgs.solve(ref, problem, weights, config, turn=turn)
+    return _finish(ref, problem, weights, res, turn)
 
 
-def _solve_queue(ref, hist, mask, w, *, boundary, config):
+def _solve_queue(ref, hist, mask, w, dt, *, boundary, config, turn):
     """LM over the whole batch on batch-last lanes, as a work queue (``solvers.lm_lanes``)."""
-    problems = jax.vmap(make_problem, in_axes=(0, 0, 0, None))(ref, hist, mask, boundary)
-    res = lm_lanes.solve_batch(ref, problems, w, config)
-    return jax.vmap(_finish)(ref, problems, w, res)
+    problems = jax.vmap(lambda r, h, m: make_problem(r, h, m, boundary, dt=dt))(ref, hist, mask)
+    res = lm_lanes.solve_batch(ref, problems, w, config, turn=turn)
+    return jax.vmap(functools.partial(_finish, turn=turn))(ref, problems, w, res)
+
+
+def check_guard(guard: str | None) -> str | None:
+    """Validate a ``refine`` guard (None or "deficit"); raise ValueError naming the choices."""
+    if guard not in GUARDS:
+        raise ValueError(f"guard must be one of {GUARDS}, got {guard!r}")
+    return guard
+
+
+# turn variants the batch-last lanes implement (all of them)
+LANE_TURNS = cost.TURNS
+
+
+def _guard(ref, x, j0, j1, conv, status, hist, mask, dt, limits, d):
+    """guard="deficit": revert the rows whose refined plan has a higher deficit than the input.
+
+    The deficit is that of the plan as returned: poses for (N, 3) input, positions (headings
+    derived, as ``metrics.deficit`` does for (N, 2) plans) for (N, 2) input.
+    """
+    before = deficit(ref[..., :d], hist, mask, dt, limits)
+    after = deficit(x[..., :d], hist, mask, dt, limits)
+    harm = after > before
+    x = jnp.where(harm[:, None, None], ref, x)
+    return x, jnp.where(harm, j0, j1), conv & ~harm, jnp.where(harm, HARMFUL, status)
 
 
 def _is_traced(*xs) -> bool:
@@ -136,6 +168,8 @@ def _validate(plans, history, history_mask, weights, dt):
             )
     elif history_mask is not None:
         raise ValueError(f"history_mask given (shape {history_mask.shape}) without history")
+    if isinstance(dt, bool) or not isinstance(dt, float | int):
+        check_real(dt, "dt")
     if not np.isscalar(dt) and np.ndim(dt) != 0 or not np.isfinite(dt) or float(dt) <= 0:
         raise ValueError(f"dt must be a positive finite scalar in seconds, got {dt!r}")
     for name, w in zip(cost.Weights._fields, weights, strict=True):
@@ -144,7 +178,7 @@ def _validate(plans, history, history_mask, weights, dt):
         if isinstance(w, float | int) and not isinstance(w, bool):
             if math.isfinite(w) and w >= 0:  # fast path for the usual Python scalars
                 continue
-        w = np.asarray(w)
+        w = np.asarray(check_real(w, f"weights.{name}"))
         if w.shape not in ((), batch):
             raise ValueError(f"weights.{name} must be a scalar or of shape {batch}, got {w.shape}")
         if not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -178,6 +212,9 @@ def refine(
     dt: float = DEFAULT_DT,
     solver: gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig | str = "lm",
     dtype: str | None = "float64",
+    turn: str = "paper",
+    guard: str | None = None,
+    limits: str | Limits = "paper",
 ) -> RefineResult:
     """Refine a batch of plans with ECO.
 
@@ -189,26 +226,47 @@ def refine(
         history_mask: (..., K) bool, True where a history pose exists (episode start); None = all.
         weights: ECO weights; each leaf a scalar or of the plans' batch shape.
         boundary: start ("history" | "first_waypoint") and end ("pinned" | "free").
-        dt: waypoint period in seconds (validated and kept for the metrics; the objective itself
-            is geometric).
+        dt: waypoint period in seconds (the paper's objective is geometric; ``turn="scaled"``
+            and the guard read it).
         solver: "lm" (default: Levenberg-Marquardt, ``solvers.gauss_newton``, the fastest backend
             at the same objective, see bench/RESULTS.md) or "lbfgs" (jaxopt L-BFGS, the paper's
             solver family), or a ``GaussNewtonConfig`` / ``LbfgsConfig`` for non-default
             settings. Both differentiate the refined plan implicitly (reverse mode).
         dtype: "float64" (default; enables x64 for this call if the caller has not) or "float32",
             or None to keep the input's floating dtype.
+        turn: the turn-penalty variant (``cost``): "paper" (default, the published C), "scaled"
+            (a hinge on the yaw rate each waypoint triple implies, against 0.95 rad/s: speed-
+            and dt-independent, leaves feasible arcs alone) or "none" (no turn term, w_c
+            ignored).
+        guard: None (default) or "deficit": where the refined plan's kinematic deficit
+            (``metrics.deficit`` at `limits` and `dt`, history included) is above the input
+            plan's, return the input plan unchanged with ``converged`` False and ``status``
+            HARMFUL, in the same compiled call.
+        limits: the guard's motion limits: a preset name ("paper", "hugsim", "navsim") or a
+            ``Limits``.
 
     Returns:
         RefineResult with arrays of the input's kind (numpy in, numpy out; JAX in, JAX out).
 
     Raises:
         ValueError: bad shapes, N < 3, mismatched batch shapes, non-finite values (naming the
-            argument, its shape and the first offending batch index), bad weights or dt.
+            argument, its shape and the first offending batch index), bad weights or dt, or an
+            input that is not a real numeric array (object, string, complex or bool dtype, a
+            ragged or None-holding list; naming the argument).
     """
     boundary = check_boundary(Boundary(*boundary))
     config = _solver_config(solver)
+    turn = cost.check_turn(turn)
+    guard = check_guard(guard)
+    limits = limits_preset(limits)
     as_numpy = not isinstance(plans, jax.Array)
     traced = _is_traced(plans, history, history_mask, *weights)
+    # the kind first (a dtype check; ragged lists, object, string, complex, bool), before any
+    # cast: np.asarray(mask, bool) would turn an object mask into a valid-looking one
+    plans = check_real(plans, "plans")
+    history = None if history is None else check_real(history, "history")
+    if history_mask is not None:
+        history_mask = check_real(history_mask, "history_mask", mask=True)
     if not traced:
         plans = np.asarray(plans) if as_numpy else plans
         history = None if history is None else (np.asarray(history) if as_numpy else history)
@@ -225,7 +283,9 @@ def refine(
     x64 = np.dtype(dtype) == np.float64 and not jax.config.jax_enable_x64
     ctx = jax.enable_x64(True) if x64 else contextlib.nullcontext()
     with ctx:
-        out = _refine(plans, history, history_mask, weights, boundary, config, dtype)
+        out = _refine(
+            plans, history, history_mask, weights, boundary, config, dtype, dt, turn, guard, limits
+        )
     if as_numpy:
         # np.asarray per leaf: ~20 us for the whole result at B = 1, against ~200 us for
         # jax.device_get (measured; it dominated the closed-loop latency)
@@ -245,7 +305,9 @@ def _solver_config(solver) -> gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig
     )
 
 
-def _refine(plans, history, history_mask, weights, boundary, config, dtype) -> RefineResult:
+def _refine(
+    plans, history, history_mask, weights, boundary, config, dtype, dt, turn, guard, limits
+) -> RefineResult:
     # host-side conversion for concrete inputs: the jit call then transfers everything at once
     xp = np if isinstance(plans, np.ndarray) else jnp
     plans = xp.asarray(plans, dtype)
@@ -253,11 +315,17 @@ def _refine(plans, history, history_mask, weights, boundary, config, dtype) -> R
     if history_mask is None:
         history_mask = xp.ones(history.shape[-2:-1], bool)
     w = cost.Weights(*(xp.asarray(v, dtype) for v in weights))
-    return _solve_batch(plans, history, xp.asarray(history_mask, bool), w, boundary, config)
+    dt = xp.asarray(dt, dtype)
+    lim = Limits(*(xp.asarray(v, dtype) for v in limits))
+    return _solve_batch(
+        plans, history, xp.asarray(history_mask, bool), w, dt, lim, boundary, config, turn, guard
+    )
 
 
-@jax.jit(static_argnames=("boundary", "config"))
-def _solve_batch(plans, history, history_mask, weights, boundary, config) -> RefineResult:
+@jax.jit(static_argnames=("boundary", "config", "turn", "guard"))
+def _solve_batch(
+    plans, history, history_mask, weights, dt, limits, boundary, config, turn, guard
+) -> RefineResult:
     """Flatten the batch, solve every plan, restore the batch shape: one compiled call.
 
     Batching (measured, bench/RESULTS.md): on a 2-core CPU, vmap of a while-loop solver runs
@@ -274,16 +342,19 @@ def _solve_batch(plans, history, history_mask, weights, boundary, config) -> Ref
     w = cost.Weights(*(jnp.broadcast_to(v, batch).reshape(b) for v in weights))
 
     def one(args):
-        return _solve_one(*args, boundary=boundary, config=config)
+        return _solve_one(*args, dt, boundary=boundary, config=config, turn=turn)
 
     lm = isinstance(config, gauss_newton.GaussNewtonConfig)
     lanes = lm and config.loop == "while" and config.hessian in ("gauss_newton", "hybrid")
+    lanes = lanes and turn in LANE_TURNS
     if lanes and b >= QUEUE_MIN_BATCH:
-        out = _solve_queue(ref, hist, mask, w, boundary=boundary, config=config)
+        out = _solve_queue(ref, hist, mask, w, dt, boundary=boundary, config=config, turn=turn)
     else:
         chunk = 8 if lm else 1
         out = jax.lax.map(one, (ref, hist, mask, w), batch_size=chunk)
     x, j1, j0, steps, conv, status = out
+    if guard == "deficit":
+        x, j1, conv, status = _guard(ref, x, j0, j1, conv, status, hist, mask, dt, limits, d)
     poses = x.reshape(batch + (n, 3))
     # pinned rows are the input's rows bit for bit (apply_pins selects them)
     plan = poses if d == 3 else poses[..., :2]

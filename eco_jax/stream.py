@@ -29,7 +29,7 @@ from .cost import Weights
 from .data import io
 from .data.dataset import FORMAT, PlanDataset, plan_length, row_problems
 from .metrics import limits_preset, violations
-from .refine import STATUS_NAMES, refine
+from .refine import HARMFUL, STATUS_NAMES, refine
 
 BAD_ROW = "bad_row"  # status of a row that was not refined
 MESH_AXIS = "batch"  # the mesh axis the batch is sharded over
@@ -48,6 +48,9 @@ class RefineOptions(NamedTuple):
         n: the expected plan length N for a ragged plan column (None: the most common length
             in the first chunk); a rectangular column's N is its own.
         dt: seconds, the period of every row of an input without a ``dt`` column.
+        turn: ``refine``'s turn-penalty variant ("paper", "scaled", "none").
+        guard: ``refine``'s do-no-harm guard (None or "deficit", judged at `limits`); a
+            reverted row has status "harmful".
     """
 
     weights: Weights = Weights()
@@ -58,6 +61,8 @@ class RefineOptions(NamedTuple):
     chunk_size: int = 4096
     n: int | None = None
     dt: float | None = None
+    turn: str = "paper"
+    guard: str | None = None
 
 
 class RunSummary(NamedTuple):
@@ -70,6 +75,7 @@ class RunSummary(NamedTuple):
         bad_rows: rows flagged and passed through.
         bad_reasons: count per reason.
         status: count per status name.
+        harmful_rows: rows reverted by the guard (status "harmful"; 0 without a guard).
         seconds: wall time of this invocation.
         refined_per_second: rows refined by this invocation per second.
     """
@@ -80,6 +86,7 @@ class RunSummary(NamedTuple):
     bad_rows: int
     bad_reasons: dict
     status: dict
+    harmful_rows: int
     seconds: float
     refined_per_second: float
 
@@ -200,7 +207,8 @@ def _refine_group(plans, rows, history, mask, dt, n, d, size, mesh, options, out
     p_dev, h_dev, m_dev = (None if a is None else _put(jnp.asarray(a), mesh) for a in (p, h, m))
     res = refine(
         p_dev, h_dev, m_dev, weights=options.weights, boundary=options.boundary, dt=dt,
-        solver=options.solver, dtype=options.dtype,
+        solver=options.solver, dtype=options.dtype, turn=options.turn, guard=options.guard,
+        limits=options.limits,
     )  # fmt: skip
     limits = limits_preset(options.limits)
     d0, d1 = _deficits(p_dev, res.plan, h_dev, m_dev, jnp.asarray(dt, dtype), limits)
@@ -233,7 +241,18 @@ def _manifest(source: io.PlanSource, options: RefineOptions, n: int) -> dict:
         "limits": options.limits,
         "n": n,
         "dt": options.dt,
-    }
+    } | _variant(options)
+
+
+def _variant(options: RefineOptions) -> dict:
+    """The objective variant and guard, recorded only where they differ from the defaults (so
+    a manifest written before they existed still matches a default run)."""
+    out = {}
+    if options.turn != "paper":
+        out["turn"] = options.turn
+    if options.guard is not None:
+        out["guard"] = options.guard
+    return out
 
 
 def open_parts(source, options: RefineOptions) -> tuple[io.PlanSource, int, int]:
@@ -329,6 +348,7 @@ def _summarize(out_dir, parts, resumed, seconds, refined_rows) -> RunSummary:
         bad_rows=status.get(BAD_ROW, 0),
         bad_reasons=dict(sorted(reasons.items())),
         status=dict(sorted(status.items())),
+        harmful_rows=status.get(STATUS_NAMES[HARMFUL], 0),
         seconds=seconds,
         refined_per_second=refined_rows / max(seconds, 1e-9),
     )

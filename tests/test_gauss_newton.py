@@ -163,3 +163,34 @@ def test_stops_at_working_precision(x64):
         )
         g = jax.grad(cost.solver_objective)(jnp.asarray(res.poses[i]), problem, cost.Weights())
         assert float(jnp.linalg.norm(g)) <= 1e-7 * (1.0 + res.objective[i])
+
+
+@pytest.mark.parametrize("turn", ["scaled", "none"])
+def test_turn_variant_exact_hessian_is_the_autodiff_hessian(x64, turn):
+    """The same Jacobian protocol for the turn variants: fixed part + 2 J_c^T J_c (analytic
+    ``_turn_jacobian``) + the analytic curvature equals jax.hessian of the solver objective, and
+    the gradient is jax.grad's, on real-log plans bent so that the yaw-rate gates open."""
+    plans, hist, mask, _ = helpers.real_plans(n=6, limit=24, seed=5)
+    w = cost.Weights()
+    rng = np.random.default_rng(0)
+    opened = 0
+
+    @jax.jit
+    def both(x, problem):
+        fixed = gauss_newton._fixed_hessian(x, problem, w)
+        lin = gauss_newton._linearize(x.ravel(), x.shape, problem, w, "exact", fixed, turn)
+        gn = gauss_newton._linearize(x.ravel(), x.shape, problem, w, "gauss_newton", fixed, turn)
+        f = lambda v: cost.solver_objective(v.reshape(x.shape), problem, w, turn=turn)  # noqa: E731
+        return lin, gn[3], jax.hessian(f)(x.ravel()), jax.grad(f)(x.ravel()), f(x.ravel())
+
+    for i in range(len(plans)):
+        problem = make_problem(
+            jnp.asarray(plans[i]), jnp.asarray(hist[i]), jnp.asarray(mask[i]), Boundary(), dt=0.5
+        )
+        x = problem.ref.at[:, :2].add(jnp.asarray(rng.normal(size=(6, 2))))  # kinks
+        (_, f, g, h), h_gn, h_ref, g_ref, f_ref = both(x, problem)
+        np.testing.assert_allclose(h, h_ref, atol=1e-10 * float(jnp.abs(h_ref).max()))
+        np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(f, f_ref, rtol=1e-13)
+        opened += int(np.abs(h - h_gn).max() > 1e-6)
+    assert turn == "none" or opened >= 5, "too few plans with an open gate to test the curvature"

@@ -249,3 +249,102 @@ def test_position_plan_endpoint_and_fd(x64, data):
     jac_cols = np.moveaxis(diag.reshape(b, n * 3, n * 2), -1, 1)
     fd, same = _fd_columns(f, plans, lambda q: _gates(q, hist, mask), H_REL)
     assert _check_columns(jac_cols, fd, same, RTOL) >= 0.9 * same.size
+
+
+# ---- turn="scaled" (the implied yaw-rate hinge, eco_jax issue 16): the same implicit gradients
+
+W0_RATE, DT = 0.95, 0.5  # rad/s, s: the scaled turn penalty's threshold and the period
+# w_d = 1 keeps enough of the kinks below that the yaw-rate hinge stays open at the optimum of
+# some plans (with the paper's w_d = 0.05, S smooths every kink below 0.95 rad/s)
+W_SCALED = np.log([3.0, 8.0, 1.0])
+
+
+def _scaled_gates(poses, hist, mask):
+    """Numpy gate of the scaled turn penalty: |angle(b) - angle(a)| / dt > 0.95 rad/s on nonzero
+    chords (the short-chord fade is smooth, no gate), (B, M-2) bool (independent of ``cost``)."""
+    poses, hist, mask = (np.asarray(a) for a in (poses, hist, mask))
+    b = poses.shape[0]
+    z = np.concatenate([hist[..., :2], np.zeros((b, 1, 2)), poses[..., :2]], axis=1)
+    ok = np.concatenate([mask, np.ones((b, 1 + poses.shape[1]), bool)], axis=1)
+    a, c = z[:, 1:-1] - z[:, :-2], z[:, 2:] - z[:, 1:-1]
+    phi = np.arctan2(a[..., 0] * c[..., 1] - a[..., 1] * c[..., 0], np.sum(a * c, axis=-1))
+    exists = ok[:, :-2] & ok[:, 1:-1] & ok[:, 2:]
+    nonzero = (np.hypot(*np.moveaxis(a, -1, 0)) > 0) & (np.hypot(*np.moveaxis(c, -1, 0)) > 0)
+    return exists & nonzero & (np.abs(phi) / DT > W0_RATE)
+
+
+def _fd_smooth_columns(f, x, gate_of, h):
+    """As ``_fd_columns``, and a third (B, C) flag: the two one-sided differences agree (to 1 %),
+    so the solution did not jump to another local minimum between x - h and x + h (the scaled
+    hinge's objective is not convex, and L-BFGS can land elsewhere from a shifted start)."""
+    b = x.shape[0]
+    flat = x.reshape(b, -1)
+    f0 = f(x)
+    g0 = gate_of(f0)
+    cols, same, smooth = [], [], []
+    for j in range(flat.shape[1]):
+        e = jnp.zeros_like(flat).at[:, j].set(h).reshape(x.shape)
+        fp, fm = f(x + e), f(x - e)
+        cols.append(_central(fp, fm, h).reshape(b, -1))
+        fwd, bwd = _central(fp, f0, h / 2).reshape(b, -1), _central(f0, fm, h / 2).reshape(b, -1)
+        gap = np.linalg.norm(fwd - bwd, axis=-1)
+        size = np.linalg.norm(fwd, axis=-1) + np.linalg.norm(bwd, axis=-1)
+        smooth.append(gap <= 1e-2 * size + 1e-4)
+        gp, gm = gate_of(fp), gate_of(fm)
+        same.append(np.all((gp == g0) & (gm == g0), axis=-1))
+    return np.stack(cols, axis=1), np.stack(same, axis=1), np.stack(smooth, axis=1)
+
+
+def _touches_plan(gates, k):
+    """Gates of triples that contain a plan row (the all-history triples are constants)."""
+    return gates[:, k - 1 :]
+
+
+@jax.jit(static_argnames="solver")
+def _solve_scaled(log_w, plans, hist, mask, solver):
+    w = eco.Weights(*jnp.exp(log_w))
+    res = eco.refine(plans, hist, mask, weights=w, solver=solver, turn="scaled", dt=DT)
+    return res.poses, res.converged
+
+
+def _poses_scaled(log_w, plans, hist, mask, solver):
+    poses, converged = _solve_scaled(log_w, plans, hist, mask, solver)
+    if not isinstance(converged, jax.core.Tracer):
+        assert np.all(converged), f"solve did not converge for plans {np.argwhere(~converged)}"
+    return poses
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("solver", BACKENDS)
+def test_scaled_turn_gradients_match_fd(x64, data, solver):
+    """Implicit d x* / d (log w, plans) with turn="scaled", both backends, against central
+    differences of the solved plans (same-gate columns); w_c's column is exactly zero where no
+    scaled gate is open at the optimum and nonzero somewhere."""
+    plans, hist, mask = data
+    plans = plans.at[:, 1:-1, 1].add(jnp.asarray([2.0, -2.0, 2.0, -2.0])[None])  # zig-zag kinks
+    with jax.enable_x64(True):
+        lw = jnp.asarray(W_SCALED)
+        d_w, d_p = jax.jacrev(_poses_scaled, argnums=(0, 1))(lw, plans, hist, mask, solver)
+        d_w, d_p = np.asarray(d_w), np.asarray(d_p)
+        b, n = plans.shape[:2]
+        gate_of = lambda q: _scaled_gates(q, hist, mask)  # noqa: E731
+        f_w = lambda v: _poses_scaled(v, plans, hist, mask, solver)  # noqa: E731
+        g0 = gate_of(f_w(lw))
+        active = _touches_plan(g0, hist.shape[1]).any(axis=-1)
+        assert active.any() and not active.all(), active
+        cols, same = [], []
+        for k in range(3):
+            e = H_REL * jnp.eye(3)[k]
+            fp, fm = f_w(lw + e), f_w(lw - e)
+            cols.append(_central(fp, fm, H_REL).reshape(b, -1))
+            same.append(np.all((gate_of(fp) == g0) & (gate_of(fm) == g0), axis=-1))
+        jac_w = np.moveaxis(d_w.reshape(b, -1, 3), -1, 1)
+        same_w = np.stack(same, axis=1)
+        assert _check_columns(jac_w, np.stack(cols, axis=1), same_w) >= 0.9 * same_w.size
+        assert np.abs(jac_w[~active, 1]).max() <= 1e-9 * np.abs(jac_w).max()
+        assert np.abs(jac_w[active, 1]).max() > 1e-6
+        f_p = lambda p: _poses_scaled(lw, p, hist, mask, solver)  # noqa: E731
+        fd_p, same_p, smooth_p = _fd_smooth_columns(f_p, plans, gate_of, H_REL)
+        jac_p = np.moveaxis(_diag_blocks(d_p, b).reshape(b, n * 3, n * 3), -1, 1)
+        assert smooth_p.mean() >= 0.9
+        assert _check_columns(jac_p, fd_p, same_p & smooth_p) >= 0.8 * same_p.size

@@ -336,3 +336,146 @@ def test_lm_lanes_reexports_its_seams():
     for module, names in homes.items():
         for name in names:
             assert getattr(lm_lanes, name) is getattr(module, name), name
+
+
+# ---- the turn-penalty variants (eco_jax issue 16) on the lanes, against the per-plan LM
+
+
+def _turn_inputs(limit, seed=0, noise=0.3):
+    """Real-log plans with position noise (scaled-turn gates open), problems carrying dt."""
+    plans, hist, mask = _batch(limit, seed)
+    problems = jax.vmap(lambda r, h, m: make_problem(r, h, m, Boundary(), dt=0.5))(
+        plans, hist, mask
+    )
+    b = plans.shape[0]
+    w = cost.Weights(*(jnp.full((b,), v) for v in (3.0, 8.0, 0.05)))
+    x = plans + noise * jax.random.normal(jax.random.key(seed), plans.shape)
+    return plans, x, problems, w
+
+
+def _dense(bands, b, size):
+    dense = np.zeros((b, size, size))
+    bands = np.asarray(bands)
+    for k in range(bands.shape[0]):
+        for s in range(k, size):
+            dense[:, s, s - k] = dense[:, s - k, s] = bands[k, s]
+    return dense
+
+
+@pytest.mark.parametrize("turn", ["scaled", "none"])
+def test_turn_variant_linearize_matches_autodiff(x64, turn):
+    """The lanes' closed-form residuals, gradient, Gauss-Newton bands and (for "scaled") the
+    curvature bands equal cost.solver_objective, jax.grad and the per-plan backend's 2 J^T J
+    and exact Hessian (``gauss_newton._linearize``), for each turn variant."""
+    _, x, problems, w = _turn_inputs(48)
+    b, n = x.shape[:2]
+
+    @jax.jit
+    def run(x, problems, w):
+        lp = lm_lanes_problem.lane_problems(problems, w)
+        lin = lm_lanes_linearization.linearize(jnp.transpose(x, (2, 1, 0)), lp, turn=turn)
+        f = lambda v, p, w: cost.solver_objective(v, p, w, turn=turn)  # noqa: E731
+
+        def per_plan(x, p, w):
+            fixed = gauss_newton._fixed_hessian(x, p, w)
+            lin = gauss_newton._linearize
+            gn = lin(x.ravel(), x.shape, p, w, "gauss_newton", fixed, turn)[3]
+            ex = lin(x.ravel(), x.shape, p, w, "exact", fixed, turn)[3]
+            return gn, ex
+
+        gn, ex = jax.vmap(per_plan)(x, problems, w)
+        return lin, jax.vmap(f)(x, problems, w), jax.vmap(jax.grad(f))(x, problems, w), gn, ex
+
+    lin, val, grad, gn, ex = run(x, problems, w)
+    np.testing.assert_allclose(lin.value, val, rtol=1e-12)
+    np.testing.assert_allclose(np.transpose(lin.grad, (2, 1, 0)), grad, rtol=1e-9, atol=1e-9)
+
+    def positions(h):
+        return np.asarray(h).reshape(b, n, 3, n, 3)[:, :, :2, :, :2].reshape(b, 2 * n, 2 * n)
+
+    gn, ex = positions(gn), positions(ex)
+    scale = np.abs(ex).max()
+    np.testing.assert_allclose(_dense(lin.hess_p, b, 2 * n), gn, atol=1e-12 * scale)
+    if turn == "none":
+        assert lin.curv is None and lin.resid.shape[0] == 3 * (n + 1) + 6 * n
+        np.testing.assert_array_equal(ex, gn)
+    else:
+        curv = _dense(lin.curv, b, 2 * n)
+        np.testing.assert_allclose(curv, ex - gn, atol=1e-12 * scale)
+        assert np.abs(curv).max() > 1e-3 * scale  # the curvature is exercised
+
+
+@pytest.mark.slow
+def test_scaled_turn_lane_iterations_equal_gauss_newton_updates(x64):
+    """k lane iterations (hybrid Hessian: the scaled curvature bands in the Newton phase) from the
+    same start = k gauss_newton.update calls with turn="scaled", plan by plan."""
+    cfg = GaussNewtonConfig(multistart=False, hessian="hybrid")
+    _, x0, problems, w = _turn_inputs(48, seed=1)
+    b = x0.shape[0]
+
+    @jax.jit
+    def both(x0, k):
+        def gn_run(x, p, w):
+            s = gauss_newton.init(x, p, w, cfg, turn="scaled")
+            body = lambda _, c: gauss_newton.update(*c, p, w, cfg, turn="scaled")  # noqa: E731
+            return jax.lax.fori_loop(0, k, body, (x, s))
+
+        x_ref, s_ref = jax.vmap(gn_run)(x0, problems, w)
+        lp = lm_lanes_problem.lane_problems(problems, w)
+
+        def body(_, c):
+            return lm_lanes.update(*c, lp, cfg, turn="scaled")[:2]
+
+        x, s = jax.lax.fori_loop(0, k, body, (jnp.transpose(x0, (2, 1, 0)), _fresh_state(b, cfg)))
+        value = lm_lanes_linearization.linearize(x, lp, hessian=False, turn="scaled").value
+        return x_ref, s_ref, x, s, value
+
+    for k in (4, 12):
+        x_ref, s_ref, x, s, value = both(x0, jnp.asarray(k))
+        np.testing.assert_allclose(np.transpose(x, (2, 1, 0)), x_ref, atol=1e-9)
+        np.testing.assert_allclose(value, s_ref.value, rtol=1e-10, atol=1e-14)
+        np.testing.assert_array_equal(s.num_steps, s_ref.num_steps)
+        np.testing.assert_array_equal(s.converged, s_ref.converged)
+        np.testing.assert_array_equal(s.exact, s_ref.exact)
+        if k == 4:
+            assert np.asarray(s.exact).any() and not np.asarray(s.converged).all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("turn", ["scaled", "none"])
+def test_turn_variant_queue_matches_the_per_plan_solve(x64, turn):
+    plans, _, problems, w = _turn_inputs(96, seed=2)
+    cfg = GaussNewtonConfig()
+    per = jax.jit(jax.vmap(lambda x, p, w: gauss_newton.solve(x, p, w, cfg, turn=turn)))
+    ref = per(plans, problems, w)
+    got = jax.jit(lambda x, p, w: lm_lanes.solve_batch(x, p, w, cfg, 16, turn=turn))(
+        plans, problems, w
+    )
+    np.testing.assert_allclose(got.value, ref.value, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(got.converged, ref.converged)
+    assert np.asarray(got.converged).all()
+    np.testing.assert_array_equal(got.x[:, -1], plans[:, -1])  # pins, bit for bit
+    assert np.all(got.num_steps <= cfg.maxiter)
+
+
+@pytest.mark.slow
+def test_scaled_turn_queue_gradients_match_the_per_plan_gradients(x64, monkeypatch):
+    """Implicit gradients with turn="scaled" through the lanes equal the per-plan path's."""
+    plans, hist, mask = _batch(64, seed=3)
+    plans = plans.at[:, 1:-1, 1].add(jnp.asarray([0.6, -0.5, 0.7, -0.4])[None])  # kinks
+    c = jnp.asarray(np.random.default_rng(0).standard_normal(plans.shape))
+
+    def loss(log_w, p):
+        w = eco.Weights(*jnp.exp(log_w))
+        poses = eco.refine(p, hist, mask, weights=w, turn="scaled", dt=0.5).poses
+        return jnp.sum(poses[..., :2] * c[..., :2]) + jnp.sum(jnp.sin(poses[..., 2]) * c[..., 2])
+
+    lw = jnp.log(jnp.asarray([3.0, 8.0, 0.05]))
+    g_w, g_p = jax.jit(jax.grad(loss, argnums=(0, 1)))(lw, plans)  # the lanes
+    monkeypatch.setattr(refine_module, "QUEUE_MIN_BATCH", 10**9)
+    jax.clear_caches()
+    g_w_ref, g_p_ref = jax.jit(jax.grad(loss, argnums=(0, 1)))(lw, plans)  # per-plan path
+    np.testing.assert_allclose(g_w, g_w_ref, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(g_p, g_p_ref, rtol=1e-6, atol=1e-9)
+    assert float(g_w[1]) != 0.0  # w_c matters: scaled gates are open at the optimum
+    assert np.abs(np.asarray(g_p)).max() > 0.1

@@ -119,7 +119,7 @@ def test_failed_solve_returns_unmodified_plan(real, monkeypatch):
     plans, h, m, _ = real
     from eco_jax.solvers._result import SolverResult
 
-    def broken(x0, problem, weights, config):
+    def broken(x0, problem, weights, config, *, turn="paper"):
         bad = x0.at[1, 0].set(jnp.nan)
         return SolverResult(bad, jnp.nan, jnp.nan, jnp.asarray(3), jnp.asarray(True))
 
@@ -203,3 +203,153 @@ def test_bad_options_raise():
         eco.refine(p, solver="newton")
     with pytest.raises(ValueError, match="dtype"):
         eco.refine(p, dtype="float16")
+
+
+# not a real numeric array (eco_jax issue 15): ValueError naming the argument, before any cast
+_PLAN = np.cumsum(np.full((6, 3), 0.5), axis=0)
+_HIST = np.array([[-2.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+NOT_REAL = [
+    (dict(plans=np.array([[None, 1]] * 6)), "plans"),  # the issue's example
+    (dict(plans=_PLAN.astype(object)), "plans"),  # numbers, but an object array
+    (dict(plans=[[None, 1.0]] * 6), "plans"),
+    (dict(plans=np.full((6, 2), "1.0")), "plans"),
+    (dict(plans=_PLAN + 0j), "plans"),
+    (dict(plans=[[1.0, 2.0], [1.0], [2.0, 3.0], [3.0, 4.0]]), "plans"),  # ragged
+    (dict(plans=np.ones((6, 3), bool)), "plans"),
+    (dict(plans=jnp.asarray(_PLAN + 0j)), "plans"),
+    (dict(plans=_PLAN, history=_HIST.astype(str)), "history"),
+    (dict(plans=_PLAN, history=[[-2.0, 0.0, None], [-1.0, 0.0, 0.0]]), "history"),
+    (dict(plans=_PLAN, history=_HIST + 1j), "history"),
+    (dict(plans=_PLAN, history=_HIST, history_mask=np.array([True, None])), "history_mask"),
+    (dict(plans=_PLAN, history=_HIST, history_mask=np.array(["yes", "no"])), "history_mask"),
+    (dict(plans=_PLAN, history=_HIST, history_mask=np.ones(2, complex)), "history_mask"),
+    (dict(plans=_PLAN, weights=eco.Weights(w_s="3")), "weights.w_s"),
+    (dict(plans=_PLAN, weights=eco.Weights(w_d=np.array(0.05 + 0j))), "weights.w_d"),
+    (dict(plans=_PLAN, dt="0.5"), "dt"),
+    (dict(plans=_PLAN, dt=None), "dt"),
+    (dict(plans=_PLAN, dt=0.5j), "dt"),
+]
+
+
+@pytest.mark.parametrize("kwargs,name", NOT_REAL)
+def test_not_a_real_numeric_array_raises_naming_the_argument(kwargs, name):
+    with pytest.raises(ValueError, match=rf"^{name} must be a real numeric"):
+        eco.refine(**kwargs)
+
+
+def test_not_real_under_jit_raises_at_trace_time():
+    with pytest.raises(ValueError, match="^plans must be a real numeric array, got dtype complex"):
+        jax.jit(lambda p: eco.refine(p).plan)(jnp.asarray(_PLAN + 0j))
+
+
+def test_integer_plans_are_real_numbers():
+    res = eco.refine(np.round(_PLAN * 2).astype(np.int32))
+    assert np.isfinite(res.objective) and res.plan.dtype == np.float64
+
+
+# ---- turn-penalty variants and the do-no-harm guard (eco_jax issue 16)
+
+
+def _moves(res, plans):
+    return np.linalg.norm(res.poses[..., :2] - plans[..., :2], axis=-1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n", [6, 8])
+def test_scaled_turn_leaves_feasible_arcs_feasible(x64, n):
+    """Perfect constant-speed arcs with feasible yaw rates (2-35 m/s x 0-3.5 m/s^2, consistent
+    history): with turn="scaled" the deficit stays 0, no waypoint moves more than 0.10 m beyond
+    what the same refine without a turn term moves it, straight lines are fixed points and the
+    endpoint is bit-exact. The paper's turn penalty distorts many of them (issue 16)."""
+    plans, hist, meta = helpers.arc_grid(n)
+    assert np.all(np.asarray(eco.deficit(plans, hist, None, 0.5)) == 0)
+    res = {t: eco.refine(plans, hist, turn=t, dt=0.5) for t in ("scaled", "none")}
+    for t, r in res.items():
+        assert np.all(np.asarray(eco.deficit(r.poses, hist, None, 0.5)) == 0), t
+        np.testing.assert_array_equal(r.plan[:, -1], plans[:, -1])
+        straight = meta[:, 1] == 0
+        np.testing.assert_allclose(r.plan[straight], plans[straight], atol=1e-9)
+        assert np.all(r.status == eco.CONVERGED), (t, r.status)
+    excess = _moves(res["scaled"], plans) - _moves(res["none"], plans)
+    assert excess.max() <= 0.10, (excess.max(), meta[np.argmax(excess.max(-1))])
+
+
+def test_guard_rule_reverts_the_rows_whose_deficit_rose(x64):
+    """The guard's rule alone (``refine._guard``, no solve): rows whose candidate deficit is
+    above the input's come back as the input, status HARMFUL, converged False, objective j0;
+    the others keep the candidate and their status."""
+    plans, hist, _ = helpers.arc_grid(6)
+    b = len(plans)
+    rng = np.random.default_rng(0)
+    x = plans + np.where(np.arange(b)[:, None, None] % 3 == 0, 1.5, 0.0) * rng.normal(
+        size=plans.shape
+    )  # every third row kinked (deficit up), the others unchanged
+    mask = np.ones(hist.shape[:2], bool)
+    j0, j1 = np.full(b, 2.0), np.full(b, 1.0)
+    conv, status = np.ones(b, bool), np.full(b, eco.CONVERGED)
+    guard = jax.jit(eco.refine.__globals__["_guard"], static_argnums=10)
+    for d in (3, 2):  # poses; positions only (the deficit of the derived headings)
+        args = (plans, x, j0, j1, conv, status, hist, mask, 0.5, eco.Limits(), d)
+        x_g, j_g, c_g, s_g = guard(*args)
+        d_in = np.asarray(eco.deficit(plans[..., :d], hist, None, 0.5))
+        rose = np.asarray(eco.deficit(x[..., :d], hist, None, 0.5)) > d_in
+        assert rose.sum() >= 5 and not rose.all()
+        np.testing.assert_array_equal(np.asarray(s_g) == eco.HARMFUL, rose)
+        np.testing.assert_array_equal(np.asarray(x_g)[rose], plans[rose])
+        np.testing.assert_array_equal(np.asarray(x_g)[~rose], x[~rose])
+        np.testing.assert_array_equal(np.asarray(c_g), ~rose)
+        np.testing.assert_array_equal(np.asarray(j_g), np.where(rose, 2.0, 1.0))
+
+
+@pytest.mark.slow
+def test_guard_reverts_exactly_the_rows_whose_deficit_rose(x64):
+    """guard="deficit" with the paper's objective on the arc grid (where it distorts plans):
+    the guarded output never has a higher deficit than its input, and the reverted rows (status
+    HARMFUL, converged False, the input plan bit for bit) are exactly those whose unguarded
+    deficit rose; every other row is the unguarded result (position-only plans: the rule test
+    above)."""
+    plans, hist, _ = helpers.arc_grid(6)
+    for p in (plans,):
+        free = eco.refine(p, hist, dt=0.5)
+        safe = eco.refine(p, hist, dt=0.5, guard="deficit", limits="paper")
+        d_in = np.asarray(eco.deficit(p, hist, None, 0.5))
+        d_free = np.asarray(eco.deficit(free.plan, hist, None, 0.5))
+        d_safe = np.asarray(eco.deficit(safe.plan, hist, None, 0.5))
+        rose = d_free > d_in
+        assert rose.sum() >= 5, "the paper's objective should distort some arcs"
+        assert np.all(d_safe <= d_in)
+        np.testing.assert_array_equal(safe.status == eco.HARMFUL, rose)
+        np.testing.assert_array_equal(safe.plan[rose], p[rose])
+        assert not safe.converged[rose].any()
+        np.testing.assert_allclose(safe.objective[rose], safe.initial_objective[rose])
+        np.testing.assert_allclose(safe.plan[~rose], free.plan[~rose], atol=1e-9)
+        np.testing.assert_array_equal(safe.status[~rose], free.status[~rose])
+    assert eco.HARMFUL == 4 and eco.refine.__globals__["STATUS_NAMES"][4] == "harmful"
+
+
+def test_turn_and_guard_options_are_validated():
+    x0 = np.stack([4.0 * np.arange(1, 7), np.zeros(6), np.zeros(6)], -1)
+    with pytest.raises(ValueError, match="turn must be one of"):
+        eco.refine(x0, turn="sin")
+    with pytest.raises(ValueError, match="guard must be one of"):
+        eco.refine(x0, guard="com")
+    with pytest.raises(ValueError, match="limits must be one of"):
+        eco.refine(x0, guard="deficit", limits="fast")
+
+
+@pytest.mark.slow
+def test_scaled_turn_matches_or_beats_scipy_on_real_logs(x64):
+    """turn="scaled": our objective is the independent reference's, and at or below scipy
+    L-BFGS-B's on >= 99 % of real-log plans (both starts from the policy's plan)."""
+    plans, h, m, _ = helpers.real_plans(stride=0.5, seed=7, limit=200)
+    res = eco.refine(plans, h, m, turn="scaled", dt=0.5)
+    np.testing.assert_array_equal(res.plan[:, -1], plans[:, -1])
+    ours, theirs = [], []
+    for i in range(len(plans)):
+        _, j, _ = reference.scipy_refine_fast(plans[i], h[i], m[i], turn="scaled", dt=0.5)
+        theirs.append(j)
+        ours.append(reference.objective(res.plan[i], plans[i], h[i], m[i], turn="scaled"))
+    ours, theirs = np.array(ours), np.array(theirs)
+    np.testing.assert_allclose(res.objective, ours, rtol=1e-9, atol=1e-12)
+    ok = ours <= theirs * (1 + 1e-6) + 1e-12
+    assert ok.mean() >= 0.99, (ok.mean(), np.sort(ours / theirs)[-5:])

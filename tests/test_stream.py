@@ -259,3 +259,33 @@ def test_sharded_over_two_host_devices_equals_one(tmp_path):
     report = json.loads(res.stdout.strip().splitlines()[-1])
     assert report["devices"] == 2
     assert all(report["same"].values()), report["same"]
+
+
+@pytest.mark.slow
+def test_guard_counts_harmful_rows_in_the_summary(tmp_path):
+    """--guard deficit through the stream: rows whose deficit ECO (paper objective) would raise
+    come back unchanged with status "harmful", counted in _summary.json; the manifest records the
+    guard, so a resume without it is a different run."""
+    plans, hist, meta = helpers.arc_grid(6)
+    pick = np.flatnonzero(meta[:, 0] >= 15)[:C]  # fast feasible arcs: the paper distorts many
+    ds = dataset.PlanDataset(
+        plan=plans[pick], dt=np.full(len(pick), 0.5), history=hist[pick],
+        history_mask=np.ones(hist[pick].shape[:2], bool), future=plans[pick],
+        ids={"row_id": np.arange(len(pick), dtype=np.int64)},
+    )  # fmt: skip
+    io.write(tmp_path / "in.npz", ds)
+    options = stream.RefineOptions(chunk_size=C, guard="deficit")
+    summary = stream.run(tmp_path / "in.npz", tmp_path / "out", options)
+    out = pq.read_table(tmp_path / "out")
+    status = out.column("status").to_numpy(zero_copy_only=False)
+    harmful = status == "harmful"
+    assert harmful.sum() >= 3 and summary.harmful_rows == harmful.sum()
+    assert json.loads((tmp_path / "out" / io.SUMMARY).read_text())["harmful_rows"] == harmful.sum()
+    before = out.column("deficit_before").to_numpy()
+    after = out.column("deficit_after").to_numpy()
+    assert np.all(after <= before)
+    col = out.column("refined_plan").to_numpy(zero_copy_only=False)
+    refined = np.stack([np.stack(list(r)) for r in col])
+    np.testing.assert_array_equal(refined[harmful], plans[pick][harmful])
+    with pytest.raises(ValueError, match="different run"):
+        stream.run(tmp_path / "in.npz", tmp_path / "out", stream.RefineOptions(chunk_size=C))

@@ -23,10 +23,10 @@ from typing import NamedTuple
 import numpy as np
 
 from ..boundary import Boundary
-from ..cost import Weights
+from ..cost import Weights, check_turn
 from ..data.logs import history_from_log, interpolate_poses
 from ..frames import from_ego, to_ego
-from ..refine import refine
+from ..refine import check_guard, refine
 from ..trajectory import wrap
 from ._pad import pad_log
 
@@ -84,6 +84,8 @@ class AlpasimAdapter:
         boundary: Boundary = Boundary(),
         solver: str = "lm",
         dtype: str = "float64",
+        turn: str = "paper",
+        guard: str | None = None,
         keep_s: float = 5.0,
     ):
         """Configure the adapter.
@@ -92,10 +94,14 @@ class AlpasimAdapter:
             k: history poses K.
             dt: the ECO period, seconds (plans are resampled to it).
             weights, boundary, solver, dtype: passed to ``refine``.
+            turn, guard: passed to ``refine``: the turn-penalty variant ("paper", "scaled",
+                "none") and the do-no-harm guard (None or "deficit"; a reverted plan is the
+                upstream plan, unchanged).
             keep_s: seconds of egomotion kept beyond what the history needs.
         """
         self.k, self.dt, self.keep_s = int(k), float(dt), float(keep_s)
         self.weights, self.boundary, self.solver, self.dtype = weights, boundary, solver, dtype
+        self.turn, self.guard = check_turn(turn), check_guard(guard)
         self._t: list[int] = []
         self._q: list[np.ndarray] = []
 
@@ -158,7 +164,7 @@ class AlpasimAdapter:
             x0[:, 2] = wrap(x0[:, 2])
             res = refine(
                 x0[None], hist[None], mask[None], weights=self.weights, boundary=self.boundary,
-                dt=self.dt, solver=self.solver, dtype=self.dtype,
+                dt=self.dt, solver=self.solver, dtype=self.dtype, turn=self.turn, guard=self.guard,
             )  # fmt: skip
             delta = np.array(res.poses[0]) - x0
             delta[:, 2] = wrap(delta[:, 2])

@@ -15,10 +15,10 @@ Notation
 import numpy as np
 
 from ..boundary import Boundary
-from ..cost import Weights
+from ..cost import Weights, check_turn
 from ..data.logs import history_from_log
 from ..frames import from_hugsim, to_hugsim
-from ..refine import refine
+from ..refine import check_guard, refine
 from ._pad import pad_log
 
 HUGSIM_DT = 0.5  # s: HUGSIM's plan period
@@ -51,6 +51,8 @@ class HugsimAdapter:
         boundary: Boundary = Boundary(),
         solver: str = "lm",
         dtype: str = "float64",
+        turn: str = "paper",
+        guard: str | None = None,
     ):
         """Configure the adapter.
 
@@ -58,9 +60,13 @@ class HugsimAdapter:
             k: history poses K.
             dt: plan and history period, seconds.
             weights, boundary, solver, dtype: passed to ``refine``.
+            turn, guard: passed to ``refine``: the turn-penalty variant ("paper", "scaled",
+                "none") and the do-no-harm guard (None or "deficit"; a reverted plan is the
+                upstream plan, unchanged).
         """
         self.k, self.dt = int(k), float(dt)
         self.weights, self.boundary, self.solver, self.dtype = weights, boundary, solver, dtype
+        self.turn, self.guard = check_turn(turn), check_guard(guard)
         self.reset()
 
     def reset(self) -> None:
@@ -119,10 +125,21 @@ class HugsimAdapter:
             (N, 2) refined plan, x right / y forward, endpoint unchanged (end pinned).
         """
         self.observe(info, t)
+        return self.refine_plan(plan)
+
+    def refine_plan(self, plan: np.ndarray) -> np.ndarray:
+        """Refine a plan made at the latest observed step (no new observation; see ``refine``).
+
+        Args:
+            plan: (N, 2) HUGSIM plan (x right, y forward), metres, N >= 3, period dt.
+
+        Returns:
+            (N, 2) refined plan, x right / y forward, endpoint unchanged (end pinned).
+        """
         hist, mask = self.history()
         ego = np.asarray(from_hugsim(np.asarray(plan, float)))
         res = refine(
             ego[None], hist[None], mask[None], weights=self.weights, boundary=self.boundary,
-            dt=self.dt, solver=self.solver, dtype=self.dtype,
+            dt=self.dt, solver=self.solver, dtype=self.dtype, turn=self.turn, guard=self.guard,
         )  # fmt: skip
         return np.asarray(to_hugsim(res.plan[0]))

@@ -121,49 +121,59 @@ def _small(grad, value, tol):
     return jnp.linalg.norm(grad) <= tol * (1.0 + value)
 
 
-def _linearize(x: Float[Array, "n"], shape, problem, weights, hessian: str, fixed):
+def _linearize(
+    x: Float[Array, "n"], shape, problem, weights, hessian: str, fixed, turn: str = "paper"
+):
     """r, f, g and H at flat x: f = ||r||^2, g = 2 J^T r (reverse mode through the residuals),
     H = `fixed` + 2 J_c^T J_c (Gauss-Newton) plus, for ``hessian="exact"``, the turn-penalty
     curvature 2 sum_i r_i Hess(r_i) (``_turn_curvature``; every other residual is linear)."""
     if hessian not in HESSIANS:
         raise ValueError(f"GaussNewtonConfig.hessian must be one of {HESSIANS}, got {hessian!r}")
-    resid, vjp = jax.vjp(lambda v: cost.residuals(v.reshape(shape), problem, weights), x)
+    resid, vjp = jax.vjp(lambda v: cost.residuals(v.reshape(shape), problem, weights, turn=turn), x)
     (grad,) = vjp(2.0 * resid)
-    jac_c = _turn_jacobian(x.reshape(shape), problem, weights)
+    jac_c = _turn_jacobian(x.reshape(shape), problem, weights, turn)
     hess = fixed + 2.0 * (jac_c.T @ jac_c)
     if hessian == "exact":
-        hess = hess + _turn_curvature(x.reshape(shape), problem, weights)
+        hess = hess + _turn_curvature(x.reshape(shape), problem, weights, turn)
     return resid, resid @ resid, grad, hess
 
 
 def _fixed_hessian(x: Float[Array, "N 3"], problem: Problem, weights: cost.Weights):
     """2 J^T J of every residual but the turn penalty: S, D and the pins are linear in x (their
     Jacobian has constant entries given the masks; the wrap has slope 1), so this is computed
-    once per solve."""
-    linear = weights._replace(w_c=jnp.zeros_like(jnp.asarray(weights.w_c)))
-    jac = jax.jacfwd(lambda v: cost.residuals(v.reshape(x.shape), problem, linear))(x.ravel())
+    once per solve (the same for every turn variant)."""
+    jac = jax.jacfwd(
+        lambda v: cost.residuals(v.reshape(x.shape), problem, weights, turn="none")
+    )(x.ravel())
     return 2.0 * (jac.T @ jac)
 
 
-def _turn_jacobian(x: Float[Array, "N 3"], problem: Problem, weights: cost.Weights):
-    """Analytic Jacobian (M-2, 3N) of the turn-penalty residuals sqrt(w_c) 1_i (|c_i| - c0).
-
-    With a = p_i - p_{i-1}, b = p_{i+1} - p_i: dc/da = (b_y, -b_x), dc/db = (-a_y, a_x), so row t
-    (interior row i = t + 1 of z) is -s dc/da on p_{i-1}, s (dc/da - dc/db) on p_i and s dc/db on
-    p_{i+1}, s = sqrt(w_c) 1_i sign(c_i); anchored and pinned rows are not variables.
-    """
+def _turn_chords(x: Float[Array, "N 3"], problem: Problem):
+    """z with pins applied, its triple mask, and the chords (a, b), each (2, M-2)."""
     xp = apply_pins(x, problem)
     z = jnp.concatenate([problem.anchor, xp], axis=0)
     valid = jnp.concatenate([problem.anchor_valid, jnp.ones(x.shape[:1], bool)])
-    tri = triple_mask(valid)
+    p = z[:, :2].T
+    return z, triple_mask(valid), p[:, 1:-1] - p[:, :-2], p[:, 2:] - p[:, 1:-1]
+
+
+def _turn_jacobian(
+    x: Float[Array, "N 3"], problem: Problem, weights: cost.Weights, turn: str = "paper"
+):
+    """Analytic Jacobian (M-2, 3N) of the turn residuals sqrt(w_c) r_i (``cost.turn_parts``).
+
+    With a = p_i - p_{i-1}, b = p_{i+1} - p_i and the variant's partials dr/da, dr/db, row t
+    (interior row i = t + 1 of z) is -dr/da on p_{i-1}, dr/da - dr/db on p_i and dr/db on
+    p_{i+1}, times sqrt(w_c); anchored and pinned rows are not variables. ``turn="none"`` has
+    no rows (0, 3N).
+    """
+    if turn == "none":
+        return jnp.zeros((0, x.size), x.dtype)
+    z, tri, a, b = _turn_chords(x, problem)
     m, n_anchor = z.shape[0], problem.anchor.shape[0]
-    a = z[1:-1, :2] - z[:-2, :2]
-    b = z[2:, :2] - z[1:-1, :2]
-    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    gate = cost.turn_penalty_residual(z, tri) > 0
-    s = jnp.where(gate, jnp.sign(cross), jnp.zeros_like(cross)) * jnp.sqrt(weights.w_c)
-    da = s[:, None] * jnp.stack([b[:, 1], -b[:, 0]], axis=1)
-    db = s[:, None] * jnp.stack([-a[:, 1], a[:, 0]], axis=1)
+    parts = cost.turn_parts(a, b, tri, problem.dt, turn)
+    sw = jnp.sqrt(weights.w_c)
+    da, db = sw * parts.d_a.T, sw * parts.d_b.T  # (M-2, 2)
     shifts = [jnp.eye(m - 2, m, k, dtype=x.dtype) for k in range(3)]
     g = (
         -shifts[0][:, :, None] * da[:, None, :]
@@ -175,40 +185,56 @@ def _turn_jacobian(x: Float[Array, "N 3"], problem: Problem, weights: cost.Weigh
     return g.reshape(m - 2, -1)
 
 
-def _turn_curvature(x: Float[Array, "N 3"], problem: Problem, weights: cost.Weights):
+# chord coefficients of the three rows (t, t+1, t+2) of a triple: a = p_{t+1} - p_t,
+# b = p_{t+2} - p_{t+1}
+_COEF_A = (-1.0, 1.0, 0.0)
+_COEF_B = (0.0, -1.0, 1.0)
+
+
+def _turn_curvature(
+    x: Float[Array, "N 3"], problem: Problem, weights: cost.Weights, turn: str = "paper"
+):
     """The second-order part 2 sum_i r_i Hess(r_i) of the turn penalty's Hessian, (3N, 3N).
 
-    r_i = sqrt(w_c) 1_i (|c_i| - c0) and c_i = a^T W b with W = [[0, 1], [-1, 0]],
-    a = p_i - p_{i-1}, b = p_{i+1} - p_i, which expands to
-    p_i^T W p_{i+1} - p_{i-1}^T W p_{i+1} + p_{i-1}^T W p_i:
-    Hess(c_i) has the blocks W on (i-1, i) and (i, i+1), -W on (i-1, i+1), and their transposes.
-    With q_i = 2 r_i sqrt(w_c) 1_i sign(c_i) the term is sum_i q_i Hess(c_i) (gate held fixed).
+    Every other residual is linear, so this is all that separates 2 J^T J from the exact Hessian
+    of ``cost.solver_objective``. With q_t = 2 w_c r_t and the chord second partials of the
+    variant (``cost.turn_curvature``: h_aa, h_ab, h_bb), block (t + u, t + v) of the triple's
+    rows (u, v in 0, 1, 2) gets q_t sum of s_alpha(u) s_beta(v) h_alpha_beta over the chords
+    alpha, beta in (a, b), s_a = (-1, 1, 0), s_b = (0, -1, 1) (gates held fixed; "paper": only
+    h_ab = sign(c) W, W = [[0, 1], [-1, 0]]). ``turn="none"`` gives zeros.
     """
-    xp = apply_pins(x, problem)
-    z = jnp.concatenate([problem.anchor, xp], axis=0)
-    valid = jnp.concatenate([problem.anchor_valid, jnp.ones(x.shape[:1], bool)])
+    if turn == "none":
+        return jnp.zeros((x.size, x.size), x.dtype)
+    z, tri, a, b = _turn_chords(x, problem)
     m, n_anchor = z.shape[0], problem.anchor.shape[0]
-    a = z[1:-1, :2] - z[:-2, :2]
-    b = z[2:, :2] - z[1:-1, :2]
-    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    r = cost.turn_penalty_residual(z, triple_mask(valid))
-    q = 2.0 * weights.w_c * r * jnp.where(r > 0, jnp.sign(cross), jnp.zeros_like(cross))
-    # (M, M) scalar pattern of sum_i q_i Hess(c_i) before the 2x2 W factor (upper part only)
-    up = (
-        jnp.eye(m - 2, m, 0, dtype=x.dtype).T @ (q[:, None] * jnp.eye(m - 2, m, 1, dtype=x.dtype))
-        + jnp.eye(m - 2, m, 1, dtype=x.dtype).T @ (q[:, None] * jnp.eye(m - 2, m, 2, dtype=x.dtype))
-        - jnp.eye(m - 2, m, 0, dtype=x.dtype).T @ (q[:, None] * jnp.eye(m - 2, m, 2, dtype=x.dtype))
-    )
-    w3 = jnp.zeros((3, 3), x.dtype).at[0, 1].set(1.0).at[1, 0].set(-1.0)  # W in (x, y, theta)
-    full = jnp.kron(up, w3)
-    full = full + full.T
+    r = cost.turn_parts(a, b, tri, problem.dt, turn).resid
+    h = cost.turn_curvature(a, b, tri, problem.dt, turn)
+    q = 2.0 * weights.w_c * r
+    h_ba = jnp.swapaxes(h.h_ab, 0, 1)
+    shifts = [jnp.eye(m - 2, m, k, dtype=x.dtype) for k in range(3)]
+    full = jnp.zeros((m, 2, m, 2), x.dtype)
+    for u in range(3):
+        for v in range(3):
+            blk = (
+                _COEF_A[u] * _COEF_A[v] * h.h_aa
+                + _COEF_A[u] * _COEF_B[v] * h.h_ab
+                + _COEF_B[u] * _COEF_A[v] * h_ba
+                + _COEF_B[u] * _COEF_B[v] * h.h_bb
+            )  # (2, 2, M-2)
+            full = full + jnp.einsum("tr,tc,klt->rkcl", shifts[u], shifts[v], q[None, None] * blk)
+    full = jnp.pad(full, ((0, 0), (0, 1), (0, 0), (0, 1))).reshape(3 * m, 3 * m)
     plan = full[3 * n_anchor :, 3 * n_anchor :]
     free = jnp.repeat(~problem.pinned, 3)
     return jnp.where(free[:, None] & free[None, :], plan, jnp.zeros_like(plan))
 
 
 def init(
-    x0: Float[Array, "N 3"], problem: Problem, weights: cost.Weights, config: GaussNewtonConfig
+    x0: Float[Array, "N 3"],
+    problem: Problem,
+    weights: cost.Weights,
+    config: GaussNewtonConfig,
+    *,
+    turn: str = "paper",
 ) -> GaussNewtonState:
     """Linearize at the initial plan.
 
@@ -217,6 +243,7 @@ def init(
         problem: the ECO problem.
         weights: ECO weights.
         config: static settings.
+        turn: the turn-penalty variant of the objective (``cost.TURNS``, static).
 
     Returns:
         The state at `x0`.
@@ -224,7 +251,7 @@ def init(
     tol = default_tol(x0.dtype) if config.tol is None else config.tol
     fixed = _fixed_hessian(x0, problem, weights)
     resid, value, grad, hess = _linearize(
-        x0.ravel(), x0.shape, problem, weights, config.hessian, fixed
+        x0.ravel(), x0.shape, problem, weights, config.hessian, fixed, turn
     )
     return GaussNewtonState(
         resid=resid,
@@ -246,6 +273,8 @@ def update(
     problem: Problem,
     weights: cost.Weights,
     config: GaussNewtonConfig,
+    *,
+    turn: str = "paper",
 ) -> tuple[Float[Array, "N 3"], GaussNewtonState]:
     """One safeguarded Levenberg-Marquardt iteration; a converged state is returned unchanged.
 
@@ -255,6 +284,7 @@ def update(
         problem: the ECO problem.
         weights: ECO weights.
         config: static settings.
+        turn: the turn-penalty variant of the objective (``cost.TURNS``, static).
 
     Returns:
         (x, state) after the iteration.
@@ -265,14 +295,14 @@ def update(
     scale = diag + jnp.max(diag) * eps + eps
     hess = state.hess
     if config.hessian == "hybrid":
-        curv = _turn_curvature(x, problem, weights)
+        curv = _turn_curvature(x, problem, weights, turn)
         hess = hess + jnp.where(state.exact, curv, jnp.zeros_like(curv))
     a = hess + jnp.diag(state.damping * scale)
     chol = jnp.linalg.cholesky(a)
     d = jax.scipy.linalg.cho_solve((chol, True), -state.grad)
     xt = x.ravel() + d
     resid_t, value_t, grad_t, hess_t = _linearize(
-        xt, x.shape, problem, weights, config.hessian, state.fixed
+        xt, x.shape, problem, weights, config.hessian, state.fixed, turn
     )
     pred = -(state.grad @ d + 0.5 * d @ (hess @ d))
     # f(x) - f(x + d) = -dr . (2 r + dr), dr = r(x + d) - r(x): free of the cancellation in
@@ -374,12 +404,12 @@ def relaxed_start(
     return x0.at[:, 2].set(jnp.where(ok, up, x0[:, 2]))
 
 
-def _run(x0, problem, weights, config):
-    state = init(x0, problem, weights, config)
+def _run(x0, problem, weights, config, turn):
+    state = init(x0, problem, weights, config, turn=turn)
     if config.loop == "scan":
 
         def body(carry, _):
-            return update(*carry, problem, weights, config), None
+            return update(*carry, problem, weights, config, turn=turn), None
 
         (x, state), _ = lax.scan(body, (x0, state), None, length=config.maxiter)
     elif config.loop == "while":
@@ -389,7 +419,7 @@ def _run(x0, problem, weights, config):
             return ~s.converged & (s.num_steps < config.maxiter)
 
         def body(carry):
-            return update(*carry, problem, weights, config)
+            return update(*carry, problem, weights, config, turn=turn)
 
         x, state = lax.while_loop(cond, body, (x0, state))
     else:
@@ -405,22 +435,27 @@ def start_score(value, converged):
     return value + jnp.where(converged, 0.0, tie)
 
 
-def _run_starts(x0, problem, weights, config):
+def _run_starts(x0, problem, weights, config, turn):
     """Run from x0 and the relaxed-heading start; keep the lower final objective.
 
     ``num_steps`` is the larger of the two runs' counts (they run side by side).
     """
     if not config.multistart:
-        return _run(x0, problem, weights, config)
+        return _run(x0, problem, weights, config, turn)
     starts = jnp.stack([x0, relaxed_start(x0, problem, weights)])
-    xs, states = jax.vmap(lambda s: _run(s, problem, weights, config))(starts)
+    xs, states = jax.vmap(lambda s: _run(s, problem, weights, config, turn))(starts)
     best = jnp.argmin(start_score(states.value, states.converged))
     state = jax.tree.map(lambda a: a[best], states)
     return xs[best], state._replace(num_steps=jnp.max(states.num_steps))
 
 
 def solve(
-    x0: Float[Array, "N 3"], problem: Problem, weights: cost.Weights, config: GaussNewtonConfig
+    x0: Float[Array, "N 3"],
+    problem: Problem,
+    weights: cost.Weights,
+    config: GaussNewtonConfig,
+    *,
+    turn: str = "paper",
 ) -> SolverResult:
     """Minimise ``cost.solver_objective`` over one plan with Levenberg-Marquardt.
 
@@ -429,6 +464,8 @@ def solve(
         problem: the ECO problem.
         weights: ECO weights.
         config: static settings.
+        turn: the turn-penalty variant of the objective (``cost.TURNS``, static): every
+            variant has the same residual layout protocol and an analytic turn Jacobian.
 
     Returns:
         SolverResult with pins applied to `x`; differentiable (implicitly) with respect to
@@ -436,7 +473,7 @@ def solve(
     """
 
     def run(guess):
-        x, state = _run_starts(guess, problem, weights, config)
+        x, state = _run_starts(guess, problem, weights, config, turn)
         # float aux only: custom_root gives aux zero tangents, which ints and bools cannot carry
         aux = jnp.stack(
             [
@@ -453,7 +490,7 @@ def solve(
     else:
 
         def optimality(x):
-            return jax.grad(cost.solver_objective)(x, problem, weights)
+            return jax.grad(cost.solver_objective)(x, problem, weights, turn=turn)
 
         def tangent_solve(g, y):
             h = jax.jacfwd(g)(y)  # g is linear: its Jacobian is the exact Hessian

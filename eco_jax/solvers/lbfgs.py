@@ -7,6 +7,7 @@ with respect to both.
 """
 
 import dataclasses
+import functools
 import warnings
 
 from .. import cost
@@ -42,7 +43,12 @@ class LbfgsConfig:
 
 
 def solve(
-    x0: Float[Array, "N 3"], problem: Problem, weights: cost.Weights, config: LbfgsConfig
+    x0: Float[Array, "N 3"],
+    problem: Problem,
+    weights: cost.Weights,
+    config: LbfgsConfig,
+    *,
+    turn: str = "paper",
 ) -> SolverResult:
     """Run jaxopt L-BFGS on one plan.
 
@@ -51,13 +57,14 @@ def solve(
         problem: the ECO problem.
         weights: ECO weights.
         config: static settings.
+        turn: the turn-penalty variant of the objective (``cost.TURNS``, static).
 
     Returns:
         SolverResult with pins applied to `x`.
     """
     tol = default_tol(x0.dtype) if config.tol is None else config.tol
     solver = jaxopt.LBFGS(
-        fun=cost.solver_objective,
+        fun=functools.partial(cost.solver_objective, turn=turn),
         maxiter=config.maxiter,
         tol=tol,
         history_size=config.history,

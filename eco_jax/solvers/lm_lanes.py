@@ -21,9 +21,11 @@ Notation (L lanes; Q and H_p as in ``lm_lanes_linearization``)
     x        (3, N, L)  plan poses, coordinate-major (x, y, theta); (2, N, L) the positions
     H        = diag(H_p, H_theta): headings and positions never share a residual, so
              f = f_p(positions) + f_theta(headings)
-    curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r), added to the
-                        off-diagonal entries of H_p's blocks (j, j-1) and (j, j-2) for a lane
-                        in its Newton phase
+    curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r), added for a lane
+                        in its Newton phase: for "paper" to the off-diagonal entries of H_p's
+                        blocks (j, j-1) and (j, j-2), for "scaled" band by band
+    turn                the turn-penalty variant (``cost.TURNS``), a static keyword of every
+                        function here, as of ``gauss_newton.solve``
     damping  (H + lam diag(scale)) d = -g, scale = diag(H) + max(diag(H)) eps + eps (as the
              per-plan backend), predicted decrease -(g.d + d.H.d / 2) with
              d.H.d = -g.d - lam sum(scale d^2) (exact in exact arithmetic: A d = -g)
@@ -47,6 +49,7 @@ about 8 us per plan-iteration for vmap(gauss_newton.update); the headings about 
 elementwise chains into every consumer; ``_materialize`` stops that at the stage boundaries.
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -129,7 +132,12 @@ class Carried(NamedTuple):
 
 @lanewise
 def update(
-    x: Float[Array, "C N L"], state: LaneState, lp: LaneProblem, config: GaussNewtonConfig
+    x: Float[Array, "C N L"],
+    state: LaneState,
+    lp: LaneProblem,
+    config: GaussNewtonConfig,
+    *,
+    turn: str = "paper",
 ) -> tuple[Float[Array, "C N L"], LaneState, StepInfo]:
     """One safeguarded LM iteration per lane (``gauss_newton.update``, batch last).
 
@@ -138,7 +146,7 @@ def update(
     stopping tests and in the returned value, so that both tests read as on the whole objective.
     A lane already converged (flag set, or its gradient test met at x) is returned unchanged.
     """
-    return _iterate(x, state, lp, config, None)[:3]
+    return _iterate(x, state, lp, config, None, turn)[:3]
 
 
 @lanewise
@@ -148,14 +156,16 @@ def update_carried(
     lp: LaneProblem,
     config: GaussNewtonConfig,
     carried: Carried,
+    *,
+    turn: str = "paper",
 ) -> tuple[Float[Array, "C N L"], LaneState, StepInfo, Carried]:
     """``update`` given the residuals, value and gradient at x (``carried``, as from
     ``linearize(x, lp, hessian=False)``): only the Hessian is formed at x, and the linearisation
     at the returned x comes back (the trial point's where the step was taken)."""
-    return _iterate(x, state, lp, config, carried)
+    return _iterate(x, state, lp, config, carried, turn)
 
 
-def _iterate(x, state, lp, config, carried):
+def _iterate(x, state, lp, config, carried, turn):
     """``update`` / ``update_carried``: `carried` is None (linearise at x) or a ``Carried``."""
     if config.hessian not in ("gauss_newton", "hybrid"):
         raise ValueError("lm_lanes supports GaussNewtonConfig.hessian 'gauss_newton' or 'hybrid'")
@@ -165,7 +175,7 @@ def _iterate(x, state, lp, config, carried):
     eps = jnp.finfo(dtype).eps
     n = x.shape[1]
     go = state.num_steps[0] >= 0  # always true, unknown to the compiler (see _materialize)
-    lin_fn = linearize if joint else linearize_positions
+    lin_fn = functools.partial(linearize if joint else linearize_positions, turn=turn)
     if carried is None:
         lin = _materialize(go, lin_fn, x, lp)
     else:  # the Hessian alone (XLA drops the rest of the linearisation)
@@ -185,8 +195,10 @@ def _iterate(x, state, lp, config, carried):
     g_p = jnp.transpose(lin.grad[:2], (1, 0, 2)).reshape((2 * n, lam.shape[0]))  # s = 2 j + c
 
     def solve(hp, gp):
+        if config.hessian == "hybrid" and turn == "scaled":  # full curvature bands, one add
+            hp = hp + jnp.where(state.exact, lin.curv, 0.0)
         bands = [band_rows(hp[0] + lam * scale_p)] + [band_rows(v) for v in hp[1:]]
-        if config.hessian == "hybrid":  # the curvature where the lane is in its Newton phase
+        if config.hessian == "hybrid" and turn == "paper":  # the curvature of a Newton phase
             c1, c2 = (jnp.where(state.exact, v, 0.0) for v in lin.curv)
             for j in range(n):
                 bands[1][2 * j] = bands[1][2 * j] - c1[j]
@@ -264,7 +276,12 @@ def _take(tree, idx):
 
 @lanewise
 def solve_lanes(
-    starts: Float[Array, "C N J"], lp: LaneProblem, config: GaussNewtonConfig, lanes: int
+    starts: Float[Array, "C N J"],
+    lp: LaneProblem,
+    config: GaussNewtonConfig,
+    lanes: int,
+    *,
+    turn: str = "paper",
 ) -> LaneResult:
     """Run LM job by job on `lanes` lanes: job j solves problem ``lp[..., j]`` from
     ``starts[..., j]`` (C = 3 poses, or C = 2 positions with the headings solved apart).
@@ -281,6 +298,7 @@ def solve_lanes(
         lp: lane problems of the J jobs.
         config: LM settings (``maxiter``, ``tol``, ``damping``, ``accept``).
         lanes: static lane count (<= J).
+        turn: the turn-penalty variant (static).
 
     Returns:
         LaneResult per job.
@@ -288,7 +306,9 @@ def solve_lanes(
     total = starts.shape[-1]
     dtype = starts.dtype
     lanes = max(1, min(lanes, total))
-    lin_fn = linearize if starts.shape[0] == 3 else linearize_positions
+    lin_fn = functools.partial(
+        linearize if starts.shape[0] == 3 else linearize_positions, turn=turn
+    )
     go = jnp.sum(lp.pinned) >= 0  # always true, unknown to the compiler (see _materialize)
     lin0 = _materialize(go, lambda v, p: lin_fn(v, p, False), starts, lp)
     jobs = (starts, lp, Carried(*lin0[:3]))
@@ -319,7 +339,7 @@ def solve_lanes(
     def body(c):
         out, lane_job, (x, prob, lin), state, nxt = c
         live = lane_job < total
-        x, state, info, lin = update_carried(x, state, prob, config, lin)
+        x, state, info, lin = update_carried(x, state, prob, config, lin, turn=turn)
         fin = live & (state.converged | (state.num_steps >= config.maxiter))
         dest = jnp.where(fin, lane_job, total)
 
@@ -345,25 +365,26 @@ def solve_lanes(
     return lax.while_loop(cond, body, carry)[0]
 
 
-@jax.custom_jvp
-def _implicit(x: Float[Array, "B N 3"], problems: Problem, weights: cost.Weights):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _implicit(x: Float[Array, "B N 3"], problems: Problem, weights: cost.Weights, turn: str):
     """The identity on the solutions x*, with the implicit function theorem's tangent."""
     return x
 
 
 @_implicit.defjvp
-def _implicit_jvp(primals, tangents):
+def _implicit_jvp(turn, primals, tangents):
     """dx* = -H^{-1} (d/dtheta grad f) dtheta per plan, H the exact Hessian of
     ``cost.solver_objective`` at x* (what ``gauss_newton.solve``'s ``custom_root`` computes)."""
     x, problems, weights = primals
     _, d_problems, d_weights = tangents
+    objective = functools.partial(cost.solver_objective, turn=turn)
 
     def one(x, p, w, dp, dw):
         def grad(p, w):
-            return jax.grad(cost.solver_objective)(x, p, w)
+            return jax.grad(objective)(x, p, w)
 
         _, rhs = jax.jvp(grad, (p, w), (dp, dw))
-        h = jax.hessian(cost.solver_objective)(x, p, w).reshape(x.size, x.size)
+        h = jax.hessian(objective)(x, p, w).reshape(x.size, x.size)
         return (-jnp.linalg.solve(h, rhs.ravel())).reshape(x.shape)
 
     return x, jax.vmap(one)(x, problems, weights, d_problems, d_weights)
@@ -376,6 +397,8 @@ def solve_batch(
     weights: cost.Weights,
     config: GaussNewtonConfig,
     lanes: int | None = None,
+    *,
+    turn: str = "paper",
 ) -> SolverResult:
     """Minimise ``cost.solver_objective`` for every plan of a batch (results as
     ``vmap(gauss_newton.solve)``), on ``lanes`` batch-last lanes.
@@ -393,6 +416,8 @@ def solve_batch(
         weights: ECO weights, each leaf (B,).
         config: LM settings (``hessian`` "hybrid" or "gauss_newton").
         lanes: jobs advanced together (default min(LANES, max(MIN_LANES, B // 16))).
+        turn: the turn-penalty variant of the objective (``cost.TURNS``, static; "scaled"
+            reads ``problems.dt``). The heading terms do not depend on it.
 
     Returns:
         SolverResult with leading dim B; ``num_steps`` counts the position LM iterations;
@@ -413,10 +438,10 @@ def solve_batch(
         pick = start_score(other.value, other.converged) < start_score(head.value, head.converged)
         head = jax.tree.map(lambda a, o: jnp.where(pick, o, a), head, other)
     lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
-    out = solve_lanes(starts[:2], lp_p, config, lanes)
+    out = solve_lanes(starts[:2], lp_p, config, lanes, turn=turn)
     x = jnp.transpose(jnp.concatenate([out.x, head.theta[None]]), (2, 1, 0))
     if config.implicit_diff:
-        x = _implicit(x, problems, weights)
+        x = _implicit(x, problems, weights, turn)
     return SolverResult(
         x=jax.vmap(apply_pins)(x, problems),
         value=out.value,

@@ -13,22 +13,26 @@ Notation (L lanes; z rows 0..M-1 = A anchored rows, then N plan rows j = 0..N-1,
                         for ONE coordinate (``heading_hessian``); S and D treat x, y and theta
                         alike (the wrap has slope 1)
     a_t, b_t (2,)       the chords z[t+1] - z[t], z[t+2] - z[t+1]; c_t = a_t x b_t (m^2)
-    r_c[t]              sqrt(w_c) (|c_t| - c0) where the gate is open (``cost`` has the gate),
-                        row t of C; it touches z rows t, t+1, t+2 with the partials u0, u1, u2
+    r_c[t]              sqrt(w_c) r_t, r_t the turn residual of the variant (``cost.turn_parts``:
+                        "paper" |c_t| - c0, "scaled" |phi_t| / dt - omega0, gated), row t of C;
+                        it touches z rows t, t+1, t+2 with the partials u0, u1, u2 (none for
+                        ``turn="none"``, which has no turn rows)
     H_p      (2N, 2N)   the position block, unknowns interleaved (x_0, y_0, x_1, ...):
                         Q (x) I_2 + 2 J_C^T J_C; a turn residual touches three consecutive rows,
                         so H_p is banded with lower bandwidth 5 (``BANDWIDTH``)
     H_theta  = Q        the heading block
-    curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r) touches only the
-                        off-diagonal entries of H_p's blocks (j, j-1) and (j, j-2)
+    curvature           ``hessian="hybrid"``: the turn penalty's 2 r Hess(r); for "paper" it
+                        touches only the off-diagonal entries of H_p's blocks (j, j-1) and
+                        (j, j-2); for "scaled" every entry of blocks (j, j) and (j, j-1)
 
-Where a turn residual lives (for a new turn-penalty variant): ``linearize_positions`` computes
-r_c and its partials u0, u1, u2 (dr_c[t]/dz at rows t, t+1, t+2, each (2, M-2, L)). The gradient
-(g_c) and the Gauss-Newton blocks (blk0, blk1, blk2) are written in terms of u0, u1, u2 alone, so
-they serve any residual on three consecutive rows. The curvature is the paper's: Hess(c_t) is
-the rotation W on z rows (t, t+1) and (t+1, t+2) and -W on (t, t+2), so ``curv`` holds only its
-weights q_t, and ``lm_lanes._iterate`` adds them to the bands in that pattern; a residual with
-another Hessian needs its own curvature blocks there.
+Where a turn residual lives: ``linearize_positions`` takes r_c and its partials u0, u1, u2
+(dr_c[t]/dz at rows t, t+1, t+2, each (2, M-2, L)) from ``cost.turn_parts``, the variant's one
+definition. The gradient (g_c) and the Gauss-Newton blocks (blk0, blk1, blk2) are written in
+terms of u0, u1, u2 alone, so they serve any residual on three consecutive rows. The curvature:
+for "paper" Hess(c_t) is the rotation W on z rows (t, t+1) and (t+1, t+2) and -W on (t, t+2), so
+``curv`` holds only its weights q_t (2, N, L), and ``lm_lanes._iterate`` adds them to the bands
+in that pattern; for "scaled" ``curv`` holds full bands (BANDWIDTH + 1, 2N, L) built from the
+chords' second partials (``cost.turn_curvature``), added band by band.
 """
 
 from typing import NamedTuple
@@ -53,10 +57,11 @@ class Linearization(NamedTuple):
         hess_p: (BANDWIDTH + 1, 2N, L) bands of H_p: hess_p[k, s] = H_p[s, s - k], s = 2 j + c;
             or None.
         hess_t: (3, N, L) bands of H_theta = Q: hess_t[k, j] = Q[j, j - k]; or None.
-        curv: (2, N, L) the turn penalty's curvature 2 sum_t r_t Hess(r_t) (``lm_lanes`` adds
-            it to the bands for ``hessian="hybrid"``):
+        curv: the turn penalty's curvature 2 sum_t r_t Hess(r_t) (``lm_lanes`` adds it to
+            the bands for ``hessian="hybrid"``). "paper": (2, N, L),
             q_{r-1} + q_{r-2} on block (j, j - 1) and q_{r-2} on block (j, j - 2), times the
-            rotation W^T = [[0, -1], [1, 0]] and -W^T; or None.
+            rotation W^T = [[0, -1], [1, 0]] and -W^T; "scaled": (BANDWIDTH + 1, 2N, L) bands
+            as ``hess_p``; None for "none" or without the Hessian.
     """
 
     resid: Float[Array, "R L"]
@@ -64,18 +69,24 @@ class Linearization(NamedTuple):
     grad: Float[Array, "3 N L"]
     hess_p: Float[Array, "6 n L"] | None
     hess_t: Float[Array, "3 N L"] | None
-    curv: Float[Array, "2 N L"] | None = None
+    curv: Float[Array, "K L"] | None = None
+
+
+# chord coefficients of the rows (t, t+1, t+2) of a triple: a = z[t+1] - z[t], b = z[t+2] - z[t+1]
+_COEF_A = (-1.0, 1.0, 0.0)
+_COEF_B = (0.0, -1.0, 1.0)
 
 
 @lanewise
 def linearize_positions(
-    p: Float[Array, "2 N L"], lp: LaneProblem, hessian: bool = True
+    p: Float[Array, "2 N L"], lp: LaneProblem, hessian: bool = True, *, turn: str = "paper"
 ) -> Linearization:
     """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H_p = 2 J^T J of the position
     terms (S's position rows, C, D's position rows, the pins) at positions p, by hand.
 
     Row t of S and C touches z rows t, t+1, t+2, which is what the pads below spell out. `lp`
     may hold 3 coordinates (x, y, theta) or only the 2 positions: its first two are read.
+    `turn` is the turn-penalty variant (``cost.TURNS``, static; "scaled" reads ``lp.dt``).
     """
     n_anchor, n = lp.anchor.shape[1], p.shape[1]
     pinned = lp.pinned
@@ -86,32 +97,35 @@ def linearize_positions(
 
     r_s = (sws * lp.tri) * (z[:, 2:] - 2.0 * z[:, 1:-1] + z[:, :-2])  # (2, M-2, L)
 
-    # C, the turn penalty (``cost.turn_penalty_residual``): one residual per row t of z
+    # C, the turn penalty of the variant (``cost.turn_parts``): one residual per row t of z
+    cost.check_turn(turn)
     a = z[:, 1:-1] - z[:, :-2]
     b = z[:, 2:] - z[:, 1:-1]
-    cross = a[0] * b[1] - a[1] * b[0]
-    excess = jnp.abs(cross) - cost.TURN_THRESHOLD
-    long_a = a[0] ** 2 + a[1] ** 2 > cost.MIN_TURN_SEGMENT**2
-    long_b = b[0] ** 2 + b[1] ** 2 > cost.MIN_TURN_SEGMENT**2
-    gate = (lp.tri > 0) & long_a & long_b & (excess > 0)
-    r_c = jnp.where(gate, swc * excess, 0.0)  # (M-2, L)
+    lanes = p.shape[-1]
+    if turn == "none":
+        r_c = jnp.zeros((0, lanes), p.dtype)
+        zero = jnp.zeros_like(a)
+        u0 = u1 = u2 = zero
+    else:
+        parts = cost.turn_parts(a, b, lp.tri > 0, lp.dt, turn)
+        r_c = swc * parts.resid  # (M-2, L)
+        # C's partials: u0, u1, u2 carry the gradient and the Gauss-Newton blocks below
+        da, db = swc * parts.d_a, swc * parts.d_b  # dr_c/da, dr_c/db
+        u0, u1, u2 = -da, da - db, db  # dr_c[t]/dp at z rows t, t+1, t+2
 
     r_d = swd * (xp - ref)  # (2, N, L), zero on pinned rows
     half = jnp.sqrt(jnp.asarray(0.5, p.dtype))
     r_p = half * jnp.where(pinned, p - ref, 0.0)
-    lanes = p.shape[-1]
     resid = jnp.concatenate(
         [r_s.reshape(-1, lanes), r_c, r_d.reshape(-1, lanes), r_p.reshape(-1, lanes)]
     )
     value = jnp.sum(resid**2, axis=0)
 
     g_s = pad_rows(r_s, 2, 0) - 2.0 * pad_rows(r_s, 1, 1) + pad_rows(r_s, 0, 2)  # (2, M, L)
-    # C's partials: u0, u1, u2 carry the gradient and the Gauss-Newton blocks below
-    sgn = jnp.where(gate, jnp.sign(cross), 0.0) * swc
-    da = jnp.stack([b[1], -b[0]])  # dc/da
-    db = jnp.stack([-a[1], a[0]])  # dc/db
-    u0, u1, u2 = -sgn * da, sgn * (da - db), sgn * db  # dr_c[t]/dp at z rows t, t+1, t+2
-    g_c = pad_rows(r_c * u0, 0, 2) + pad_rows(r_c * u1, 1, 1) + pad_rows(r_c * u2, 2, 0)
+    if turn == "none":
+        g_c = jnp.zeros_like(g_s)
+    else:
+        g_c = pad_rows(r_c * u0, 0, 2) + pad_rows(r_c * u1, 1, 1) + pad_rows(r_c * u2, 2, 0)
     grad = 2.0 * ((sws * g_s + g_c)[:, n_anchor:] + swd * r_d)
     grad = jnp.where(pinned, 2.0 * half * r_p, grad)
     if not hessian:
@@ -147,27 +161,67 @@ def linearize_positions(
         inter(m2 * blk2(0, 0) + q2, m2 * blk2(1, 1) + q2),
         inter(jnp.zeros_like(q0), m2 * blk2(1, 0)),
     ]
-    # exact Hessian: 2 r_t Hess(r_t), Hess(c_t) = W on z rows (t, t+1) and (t+1, t+2), -W on
-    # (t, t+2) (``gauss_newton._turn_curvature``); q_t = 2 r_t sqrt(w_c) sign(c_t) 1_t
-    qt = 2.0 * r_c * sgn
-    curv = jnp.stack(
-        [
-            m1 * (pad_rows(qt, 1, 1) + pad_rows(qt, 2, 0))[n_anchor:],
-            m2 * pad_rows(qt, 2, 0)[n_anchor:],
+    if turn == "none":
+        return Linearization(resid, value, grad, jnp.stack(bands), None, None)
+    # exact Hessian: 2 r_t Hess(r_t) (``gauss_newton._turn_curvature``), q_t = 2 sqrt(w_c) r_c[t]
+    h = cost.turn_curvature(a, b, lp.tri > 0, lp.dt, turn)
+    if turn == "paper":
+        # Hess(c_t) = W on z rows (t, t+1) and (t+1, t+2), -W on (t, t+2); h_ab = sign(c_t) W
+        qt = 2.0 * r_c * swc * h.h_ab[0, 1]
+        curv = jnp.stack(
+            [
+                m1 * (pad_rows(qt, 1, 1) + pad_rows(qt, 2, 0))[n_anchor:],
+                m2 * pad_rows(qt, 2, 0)[n_anchor:],
+            ]
+        )
+        return Linearization(resid, value, grad, jnp.stack(bands), None, curv)
+    q = 2.0 * r_c * swc
+    # q_t times the chords' second partials; (a, b) pairs in the order aa, ab, ba, bb
+    qh = {
+        ("a", "a"): q * h.h_aa,
+        ("a", "b"): q * h.h_ab,
+        ("b", "a"): q * jnp.swapaxes(h.h_ab, 0, 1),
+        ("b", "b"): q * h.h_bb,
+    }
+    coef = {"a": _COEF_A, "b": _COEF_B}
+
+    def local(u, v):  # q_t times the (2, 2) block of z rows (t + u, t + v) of Hess(r_t)
+        terms = [
+            coef[i][u] * coef[j][v] * qh[i, j]
+            for i in "ab"
+            for j in "ab"
+            if coef[i][u] * coef[j][v] != 0.0  # skip the zeros (XLA keeps 0 * x: NaN rules)
         ]
-    )
-    return Linearization(resid, value, grad, jnp.stack(bands), None, curv)
+        return sum(terms[1:], terms[0])  # (2, 2, M-2, L)
+
+    def at4(u, s):  # u[..., r - s, :] for the plan rows r
+        return pad_rows(u, s, 2 - s)[..., n_anchor:, :]
+
+    d0 = at4(local(0, 0), 0) + at4(local(1, 1), 1) + at4(local(2, 2), 2)  # block (j, j)
+    d1 = at4(local(1, 0), 1) + at4(local(2, 1), 2)  # block (j, j - 1)
+    d2 = at4(local(2, 0), 2)  # block (j, j - 2)
+    curv = [
+        inter(m0 * d0[0, 0], m0 * d0[1, 1]),
+        inter(m1 * d1[0, 1], m0 * d0[1, 0]),
+        inter(m1 * d1[0, 0], m1 * d1[1, 1]),
+        inter(m2 * d2[0, 1], m1 * d1[1, 0]),
+        inter(m2 * d2[0, 0], m2 * d2[1, 1]),
+        inter(jnp.zeros_like(q0), m2 * d2[1, 0]),
+    ]
+    return Linearization(resid, value, grad, jnp.stack(bands), None, jnp.stack(curv))
 
 
 @lanewise
-def linearize(x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True) -> Linearization:
+def linearize(
+    x: Float[Array, "3 N L"], lp: LaneProblem, hessian: bool = True, *, turn: str = "paper"
+) -> Linearization:
     """r, f, g = 2 J^T r and (optionally) the Gauss-Newton bands H = 2 J^T J at x, by hand.
 
     Same residuals as ``cost.residuals`` (S, C, D and the pin penalty; see ``cost``), as the
     position terms (``linearize_positions``) and the heading terms (``heading_terms``), which
     share no residual.
     """
-    pos = linearize_positions(x[:2], lp, hessian)
+    pos = linearize_positions(x[:2], lp, hessian, turn=turn)
     r_t, f_t, g_t = heading_terms(x[2], lp)
     return pos._replace(
         resid=jnp.concatenate([pos.resid, r_t]),

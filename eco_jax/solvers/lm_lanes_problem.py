@@ -38,6 +38,7 @@ class LaneProblem(NamedTuple):
         w_s, w_c, w_d: (L,) ECO weights.
         offset: (L,) the objective of the terms solved apart (the headings, when ``update``
             runs on positions only), or None.
+        dt: (L,) waypoint periods, seconds (``Problem.dt``; read by ``turn="scaled"``), or None.
     """
 
     ref: Float[Array, "3 N L"]
@@ -49,6 +50,7 @@ class LaneProblem(NamedTuple):
     w_c: Float[Array, "L"]
     w_d: Float[Array, "L"]
     offset: Float[Array, "L"] | None = None
+    dt: Float[Array, "L"] | None = None
 
 
 def lane_problems(problems: Problem, weights: cost.Weights) -> LaneProblem:
@@ -65,6 +67,7 @@ def lane_problems(problems: Problem, weights: cost.Weights) -> LaneProblem:
         w_s=jnp.asarray(weights.w_s, dtype),
         w_c=jnp.asarray(weights.w_c, dtype),
         w_d=jnp.asarray(weights.w_d, dtype),
+        dt=None if problems.dt is None else jnp.asarray(problems.dt, dtype),
     )
 
 
