@@ -26,6 +26,26 @@ def _setup_jax(dtype: str) -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+TURNS = ("paper", "scaled", "none")  # cost.TURNS (not imported: the parser loads no jax)
+
+
+def _variant_options(p, guard: bool = True) -> None:
+    """--turn (the objective's turn-penalty variant) and --guard (refine's do-no-harm guard)."""
+    p.add_argument(
+        "--turn",
+        choices=TURNS,
+        default="paper",
+        help="turn penalty: paper (published), scaled (implied yaw-rate hinge), none",
+    )
+    if guard:
+        p.add_argument(
+            "--guard",
+            choices=("deficit",),
+            default=None,
+            help="revert plans whose kinematic deficit ECO raised (status harmful)",
+        )
+
+
 def _demo_data(samples: int, seed: int, n: int, k: int, dt: float):
     import jax
 
@@ -53,16 +73,22 @@ def cmd_demo(args) -> int:
     w, s = plans.shape[:2]
     hist_b = np.broadcast_to(hist[:, None], (w, s) + hist.shape[1:])
     mask_b = np.broadcast_to(mask[:, None], (w, s) + mask.shape[1:])
+    kw = dict(dt=args.dt, dtype=args.dtype, turn=args.turn, guard=args.guard)
     t0 = time.perf_counter()
-    res = refine(plans, hist_b, mask_b, dt=args.dt, dtype=args.dtype)
+    res = refine(plans, hist_b, mask_b, **kw)
     t1 = time.perf_counter()
-    res = refine(plans, hist_b, mask_b, dt=args.dt, dtype=args.dtype)
+    res = refine(plans, hist_b, mask_b, **kw)
     t2 = time.perf_counter()
     count = int(np.prod(res.objective.shape))
     print("eco-jax demo: bundled nuScenes sample (CC BY-NC-SA 4.0), emulated policy plans")
     print(f"  plans refined        {count}  ({w} windows x {s} samples, N={args.n}, K={args.k})")
     print(f"  median iterations    {np.median(res.iterations):.0f}")
     print(f"  converged            {np.mean(res.converged) * 100:.1f} %")
+    print(f"  turn penalty         {args.turn}" + (f", guard {args.guard}" if args.guard else ""))
+    if args.guard:
+        from .refine import HARMFUL
+
+        print(f"  harmful (reverted)   {int(np.sum(res.status == HARMFUL))}")
     print(f"  objective before     median {np.median(res.initial_objective):.3f}")
     print(f"  objective after      median {np.median(res.objective):.3f}")
     print(f"  wall time            {t1 - t0:.2f} s first call (with compile), {t2 - t1:.3f} s warm")
@@ -103,6 +129,7 @@ def _add_demo(sub) -> None:
     p.add_argument("--k", type=int, default=2, help="history poses K")
     p.add_argument("--dt", type=float, default=0.5, help="waypoint period, s")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    _variant_options(p)
     p.set_defaults(func=cmd_demo)
 
 
@@ -136,6 +163,8 @@ def cmd_refine(args) -> int:
         chunk_size=args.chunk_size,
         n=args.n,
         dt=args.dt,
+        turn=args.turn,
+        guard=args.guard,
     )
     devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
     src_rows = _count_rows(args.input)
@@ -160,6 +189,8 @@ def cmd_refine(args) -> int:
     print(f"  resumed parts        {summary.parts_resumed}")
     print(f"  status               {summary.status}")
     print(f"  bad rows             {summary.bad_rows} {summary.bad_reasons}")
+    if args.guard:
+        print(f"  harmful (reverted)   {summary.harmful_rows}")
     print(
         f"  wall time            {summary.seconds:.1f} s, {summary.refined_per_second:.0f} plans/s"
     )
@@ -187,6 +218,7 @@ def _add_refine(sub) -> None:
     p.add_argument("--n", type=int, default=None, help="expected N for a ragged plan column")
     p.add_argument("--devices", type=int, default=0, help="local devices to shard over (0: all)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _variant_options(p)
     p.set_defaults(func=cmd_refine)
 
 
@@ -225,7 +257,7 @@ def _add_convert(sub) -> None:
 
 
 def cmd_closed_loop(args) -> int:
-    """Log-replay closed loop with and without ECO; optionally the controller-burden replay."""
+    """Log-replay closed loop: raw plans and ECO's variants; optionally the controller burden."""
     _setup_jax(args.dtype)
     from . import closed_loop
     from .control import burden
@@ -238,11 +270,18 @@ def cmd_closed_loop(args) -> int:
         print(f"eco-jax closed-loop: unknown profile(s) {unknown}", file=sys.stderr)
         return 2
     profiles = {p: closed_loop.PROFILES[p] for p in names}
-    config = closed_loop.LoopConfig(max_steps=args.steps)
+    variant_names = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variant_names if v not in closed_loop.LOOP_VARIANTS]
+    if unknown:
+        print(f"eco-jax closed-loop: unknown variant(s) {unknown}", file=sys.stderr)
+        return 2
+    variants = {v: closed_loop.LOOP_VARIANTS[v] for v in variant_names}
+    config = closed_loop.LoopConfig(max_steps=args.steps, turn=args.turn, guard=args.guard)
     moving = closed_loop.moving_logs(logs)
     print(
         f"eco-jax closed-loop: {len(moving)} of {len(logs)} logs (routes >= "
-        f"{closed_loop.MIN_ROUTE:.0f} m), {args.seeds} seeds, profiles {names}"
+        f"{closed_loop.MIN_ROUTE:.0f} m), {args.seeds} seeds, profiles {names}, "
+        f"variants {variant_names}"
     )
     t0 = time.perf_counter()
     rows = closed_loop.run_closed_loop_table(
@@ -251,11 +290,14 @@ def cmd_closed_loop(args) -> int:
         profiles=profiles,
         weights=args.weights,
         config=config,
+        variants=variants,
     )
     print(closed_loop.format_table(rows))
     print(f"  wall time            {time.perf_counter() - t0:.1f} s (with compile)")
     if args.burden:
-        rep = closed_loop.burden_replay(logs, seed=args.seed, samples=args.samples)
+        rep = closed_loop.burden_replay(
+            logs, seed=args.seed, samples=args.samples, turn=args.turn, guard=args.guard
+        )
         everything = np.ones(rep.speed.shape, bool)
         for label, keep in (("all windows", everything), ("moving > 1 m/s", rep.speed > 1.0)):
             s = burden.summarize(
@@ -287,9 +329,15 @@ def _add_closed_loop(sub) -> None:
     p.add_argument("--profiles", default="low,default,high", help="emulator noise profiles")
     p.add_argument("--steps", type=int, default=80, help="max control steps of 0.25 s")
     p.add_argument("--weights", type=_parse_weights, default="3,8,0.05", help="w_s,w_c,w_d")
+    p.add_argument(
+        "--variants",
+        default="raw,paper,scaled,paper+guard",
+        help="table rows: raw, paper, scaled, none, paper+guard, eco (= --turn / --guard)",
+    )
     p.add_argument("--burden", action="store_true", help="also run the controller-burden replay")
     p.add_argument("--samples", type=int, default=4, help="emulated plans per window (burden)")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    _variant_options(p)
     p.set_defaults(func=cmd_closed_loop)
 
 
@@ -311,6 +359,7 @@ def cmd_tune(args) -> int:
         learning_rate=args.lr,
         grid_size=args.grid,
         dt=args.dt,
+        turn=args.turn,
     )
     print(table)
     return 0
@@ -327,6 +376,7 @@ def _add_tune(sub) -> None:
     p.add_argument("--stride", type=float, default=1.0, help="seconds between windows")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--dt", type=float, default=0.5)
+    _variant_options(p, guard=False)
     p.set_defaults(func=cmd_tune)
 
 
@@ -352,6 +402,7 @@ def _study_options(p) -> None:
     p.add_argument("--limits", choices=("paper", "hugsim", "navsim"), default="paper")
     p.add_argument("--solver", choices=("lm", "lbfgs"), default="lm")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    _variant_options(p)
 
 
 def _study_setup(args):
@@ -371,6 +422,8 @@ def _study_setup(args):
         limits=args.limits,
         solver=args.solver,
         dtype=args.dtype,
+        turn=args.turn,
+        guard=args.guard,
     )
     logs = io.load_logs(args.logs, args.pattern) if args.logs else io.load_sample()
     return studies, config, studies.study_inputs(logs, config)
@@ -407,11 +460,54 @@ def _add_sweep(sub) -> None:
     p.set_defaults(func=cmd_sweep)
 
 
-STUDIES = ("samples", "boundary", "operators", "law")
+STUDIES = ("samples", "boundary", "operators", "law", "envelope")
+
+
+def cmd_envelope(args) -> int:
+    """The validity envelope (issue 16): perfect arcs, noisy arcs and the logs' recorded futures,
+    refined by every variant; prints the table, optionally draws the heat map."""
+    import dataclasses
+
+    _setup_jax(args.dtype)
+    from . import studies
+    from .data import io
+
+    config = studies.EnvelopeConfig.quick() if args.quick else studies.EnvelopeConfig()
+    changes = dict(seed=args.seed, limits=args.limits, solver=args.solver, dtype=args.dtype)
+    if args.max_windows is not None:
+        changes["max_windows"] = args.max_windows
+    config = dataclasses.replace(config, **changes)
+    logs = io.load_logs(args.logs, args.pattern) if args.logs else io.load_sample()
+    t0 = time.perf_counter()
+    result = studies.envelope(logs, config)
+    seconds = time.perf_counter() - t0
+    a = result.arrays
+    counts = {st: int(np.sum(a["set"] == st)) for st in ("arc", "noisy", "recorded")}
+    print(
+        f"eco-jax envelope: {counts['arc']} feasible perfect arcs, {counts['noisy']} noisy arcs "
+        f"(emulated: {', '.join(config.profiles)}), {counts['recorded']} recorded futures of "
+        f"{len(logs)} logs; variants {', '.join(a['variants'])}; {seconds:.1f} s"
+    )
+    print(studies.format_table(result))
+    if args.figure:
+        try:
+            from .plotting import envelope_figure
+        except ImportError as e:
+            print(
+                "eco-jax study envelope --figure needs matplotlib: "
+                f"pip install 'eco-jax[notebooks]' ({e})",
+                file=sys.stderr,
+            )
+            return 2
+        envelope_figure(result).savefig(args.figure, dpi=100)
+        print(f"  figure               {args.figure}")
+    return 0
 
 
 def cmd_study(args) -> int:
     """Run one of the paper's studies and print its table."""
+    if args.study == "envelope":
+        return cmd_envelope(args)
     studies, config, inputs = _study_setup(args)
     fn = {
         "samples": studies.multi_sample,
@@ -426,9 +522,11 @@ def cmd_study(args) -> int:
 
 
 def _add_study(sub) -> None:
-    p = sub.add_parser("study", help="the paper's studies on real-log windows (emulated plans)")
+    p = sub.add_parser("study", help="the paper's studies and the validity envelope (real logs)")
     p.add_argument("study", choices=STUDIES)
     _study_options(p)
+    p.add_argument("--quick", action="store_true", help="envelope: the smoke-test grid")
+    p.add_argument("--figure", default=None, help="envelope: write the heat map to this PNG")
     p.set_defaults(func=cmd_study)
 
 
@@ -458,6 +556,67 @@ def _add_figures(sub) -> None:
     p.set_defaults(func=cmd_figures)
 
 
+def _proxy_config(args):
+    """The serve alpasim options as a ``serve.alpasim.ProxyConfig``."""
+    from .serve.alpasim import ProxyConfig
+
+    return ProxyConfig(
+        k=args.k, dt=args.dt, weights=args.weights, solver=args.solver, turn=args.turn,
+        guard=args.guard, dry_run=args.dry_run,
+    )  # fmt: skip
+
+
+def cmd_serve_alpasim(args) -> int:
+    """ECO between an AlpaSim runtime and its driver: a gRPC egodriver proxy (Ctrl-C stops)."""
+    import logging
+
+    _setup_jax("float64")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    try:
+        from .serve import alpasim
+    except ImportError as e:
+        print(f"eco-jax serve alpasim: {e}", file=sys.stderr)
+        return 2
+    config = _proxy_config(args)
+    mode = "dry run: forwarding unrefined" if config.dry_run else (
+        f"refining: K={config.k}, dt={config.dt} s, weights {tuple(config.weights)}, "
+        f"turn {config.turn}, guard {config.guard}"
+    )  # fmt: skip
+    print(f"eco-jax serve alpasim: driver {args.upstream}; {mode}")
+    if not config.dry_run and args.warmup:
+        print(f"  compiled the refine path in {alpasim.warm_up(config):.1f} s")
+
+    def ready(port):
+        print(f"  listening on {args.host}:{port} (point the runtime's driver endpoint here)")
+        sys.stdout.flush()
+
+    alpasim.run(
+        args.upstream, port=args.port, host=args.host, config=config, max_workers=args.workers,
+        ready=ready,
+    )  # fmt: skip
+    return 0
+
+
+def _add_serve(sub) -> None:
+    p = sub.add_parser("serve", help="ECO on a simulator's wire (alpasim: an egodriver proxy)")
+    targets = p.add_subparsers(dest="target", required=True)
+    a = targets.add_parser("alpasim", help="gRPC egodriver proxy in front of an AlpaSim driver")
+    a.add_argument("--upstream", required=True, help="the driver's HOST:PORT")
+    a.add_argument("--port", type=int, required=True, help="port the runtime connects to")
+    a.add_argument("--host", default="0.0.0.0", help="address to listen on")
+    a.add_argument("--dry-run", action="store_true", help="forward without refining (A/B runs)")
+    a.add_argument("--weights", type=_parse_weights, default="3,8,0.05", help="w_s,w_c,w_d")
+    a.add_argument("--k", type=int, default=2, help="history poses K")
+    a.add_argument("--dt", type=float, default=0.5, help="ECO period, s (plans are resampled)")
+    a.add_argument("--solver", choices=("lm", "lbfgs"), default="lm")
+    a.add_argument("--workers", type=int, default=32, help="gRPC handler threads")
+    a.add_argument(
+        "--no-warmup", dest="warmup", action="store_false", help="skip compiling at start"
+    )
+    _variant_options(a)
+    a.set_defaults(func=cmd_serve_alpasim)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="eco-jax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -469,6 +628,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_closed_loop(sub)
     _add_tune(sub)
     _add_figures(sub)
+    _add_serve(sub)
     return parser
 
 

@@ -22,7 +22,9 @@ DAC is taken as 1 and the score is an upper bound of HUGSIM's on the same plans.
 Episode: RC = route completion (arc length reached / route length, 1 once >= 90%);
 HD-score = RC * mean_j score_j over the steps played. The episode ends on a collision of the
 simulated ego box with a logged agent, on being > 10 m from the route, on completion, or when the
-log runs out.
+log runs out. A step is on a turning segment when the logged route turns within the plan horizon:
+max_i |wrap(theta(r_i) - theta(q_log(tau_j)))| >= ``TURN_HEADING`` (``is_turning``, the rule of
+``studies.envelope``); the sums of turning and straight steps are kept apart (``segments``).
 
 Sources: HUGSIM's closed-loop benchmark (iLQR tracker, 0.25 s control, NC / TTC / COM, HD-score)
 as specified in eco_jax issue 6; nuPlan's iLQR via ``control.ilqr``.
@@ -45,6 +47,7 @@ from .frames import from_ego, to_ego
 from .metrics.collision import EGO_LENGTH, EGO_WIDTH, boxes_overlap
 from .metrics.hugsim import hugsim_comfort
 from .refine import refine
+from .trajectory import wrap
 
 CONTROL_PERIOD = 0.25  # s: HUGSIM's control step
 PLAN_DT = 0.5  # s: the plan period (and the tracker's discretisation)
@@ -54,6 +57,17 @@ COMPLETE = 0.9  # fraction of the route that counts as complete
 MIN_ROUTE = 10.0  # m: scenes whose logged route is shorter are skipped by the table (parked)
 SEARCH_WINDOW = 2.0  # s: route-projection search around the expected route time
 STATE_STEP = 0.1  # s: log sampling used to estimate a logged speed and steering angle
+TURN_HEADING = 0.2  # rad: a future turns when its heading leaves +-0.2 rad of the current one
+LOOP_VARIANTS = {  # table rows: name -> LoopConfig changes (the raw plans, ECO's variants)
+    "raw": {"use_eco": False},
+    "paper": {"use_eco": True, "turn": "paper", "guard": None},
+    "scaled": {"use_eco": True, "turn": "scaled", "guard": None},
+    "none": {"use_eco": True, "turn": "none", "guard": None},
+    "paper+guard": {"use_eco": True, "turn": "paper", "guard": "deficit"},
+    "eco": {"use_eco": True},  # ECO with the LoopConfig's own turn and guard
+}
+DEFAULT_VARIANTS = ("raw", "paper", "scaled", "paper+guard")  # the table's default rows
+SEGMENTS = ("turning", "straight")  # rows of Episode.segments
 PROFILES = {  # emulator noise profiles of the table: scale factors of EmulatorProfile()
     "low": 0.5,
     "default": 1.0,
@@ -73,6 +87,8 @@ class LoopConfig:
     ego_length: float = EGO_LENGTH  # m
     ego_width: float = EGO_WIDTH  # m
     tracker: ilqr.IlqrConfig = ilqr.IlqrConfig()
+    turn: str = "paper"  # refine's turn-penalty variant ("paper", "scaled", "none")
+    guard: str | None = None  # refine's do-no-harm guard (None or "deficit")
 
 
 class Scene(NamedTuple):
@@ -106,6 +122,8 @@ class Episode(NamedTuple):
         nc, ttc, com: means over the steps played.
         steps: steps played; collided / off_route / completed: how the episode ended.
         poses: (max_steps + 1, 3) executed world poses (frozen after the end).
+        segments: (2, 5) sums over the steps played on turning / straight segments (rows,
+            ``SEGMENTS``) of (step score, NC, TTC, COM, 1); the last column counts the steps.
     """
 
     score: Array
@@ -118,6 +136,14 @@ class Episode(NamedTuple):
     off_route: Array
     completed: Array
     poses: Array
+    segments: Array
+
+
+def is_turning(future: Float[Array, "*batch N 3"]) -> Bool[Array, "*batch"]:
+    """True where a future (ego frame, current heading 0) turns: max_i |wrap(theta_i)| >=
+    ``TURN_HEADING``."""
+    theta = wrap(jnp.asarray(future)[..., 2])
+    return jnp.max(jnp.abs(theta), axis=-1) >= TURN_HEADING
 
 
 def scene_from_log(log: Log, length: int | None = None, agents: int | None = None) -> Scene:
@@ -245,11 +271,12 @@ def run_episode(
     buf0 = jnp.broadcast_to(s0[:3], (steps + 1, 3))
 
     def body(carry, j):
-        state, tau, poses, done, sums, ends, last_progress = carry
+        state, tau, poses, done, sums, ends, last_progress, segs = carry
         t_now = buf_t[j]
         pose = state[:3]
         route = _route_at(scene, tau + PLAN_DT * jnp.arange(1, config.n + 1, dtype=dtype))
         future = to_ego(route, pose)
+        turning = is_turning(to_ego(route, _route_at(scene, tau)[0]))
         if config.perfect:
             plan = future
         else:
@@ -258,7 +285,10 @@ def run_episode(
             )[0]
         if config.use_eco:
             hist, mask = history_from_log(buf_t, poses, t_now, K=config.k, dt=PLAN_DT)
-            plan = refine(plan[None], hist[None], mask[None], weights=weights, dt=PLAN_DT).poses[0]
+            plan = refine(
+                plan[None], hist[None], mask[None], weights=weights, dt=PLAN_DT,
+                turn=config.turn, guard=config.guard,
+            ).poses[0]  # fmt: skip
         nc, ttc, com = _plan_scores(plan, pose, t_now, scene, config)
         res = ilqr.track(plan, state[3], state[4], dt=PLAN_DT, config=config.tracker)
         nxt = bicycle.step(state, res.inputs[0], h)
@@ -278,7 +308,9 @@ def run_episode(
         live = ~done
         w = live.astype(dtype)
         step_score = nc * (5.0 * ttc + 2.0 * com) / 7.0
-        sums = sums + w * jnp.stack([step_score, nc, ttc, com, jnp.ones_like(nc)])
+        step = jnp.stack([step_score, nc, ttc, com, jnp.ones_like(nc)])
+        sums = sums + w * step
+        segs = segs + w * jnp.stack([turning, ~turning]).astype(dtype)[:, None] * step[None]
         ends = jnp.where(live, jnp.stack([collided, off_route, completed]), ends)
         progress = jnp.where(live, progress, last_progress)
         state = jnp.where(live, nxt, state)
@@ -286,11 +318,13 @@ def run_episode(
         later = (jnp.arange(steps + 1) > j)[:, None] & live
         poses = jnp.where(later, jnp.broadcast_to(state[:3], poses.shape), poses)
         done = done | collided | off_route | completed | timeout
-        return (state, tau, poses, done, sums, ends, progress), None
+        return (state, tau, poses, done, sums, ends, progress, segs), None
 
     carry = (s0, tau0, buf0, jnp.asarray(False), jnp.zeros(5, dtype), jnp.zeros(3, bool))
-    carry = carry + (jnp.zeros((), dtype),)
-    (_, _, poses, _, sums, ends, progress), _ = jax.lax.scan(body, carry, jnp.arange(steps))
+    carry = carry + (jnp.zeros((), dtype), jnp.zeros((2, 5), dtype))
+    (_, _, poses, _, sums, ends, progress, segs), _ = jax.lax.scan(
+        body, carry, jnp.arange(steps)
+    )
     count = jnp.maximum(sums[4], 1.0)
     completed = ends[2]
     rc = jnp.where(completed, 1.0, jnp.clip(progress, 0.0, 1.0))
@@ -305,6 +339,7 @@ def run_episode(
         off_route=ends[1],
         completed=completed,
         poses=poses,
+        segments=segs,
     )
 
 
@@ -346,10 +381,12 @@ def run_closed_loop_table(
     profiles: dict[str, float] | None = None,
     weights: Weights = Weights(),
     config: LoopConfig = LoopConfig(),
+    variants: dict[str, dict] | None = None,
 ) -> list[dict]:
-    """Closed loop on every moving log, with and without ECO, per emulator profile.
+    """Closed loop on every moving log, per variant (raw plans, ECO's variants) and profile.
 
-    All scenes and seeds of one (profile, ECO) cell run in one jitted, vmapped call.
+    All scenes and seeds of one (variant, profile) cell run in one jitted, vmapped call; each
+    variant compiles once (the profile is data).
 
     Args:
         logs: loaded logs with agents (e.g. ``data.io.load_logs(dir, "nuscenes_*.npz")``);
@@ -357,57 +394,92 @@ def run_closed_loop_table(
         seeds: emulator seeds; each seed is one episode per scene.
         profiles: name -> noise scale of ``EmulatorProfile()`` (default ``PROFILES``).
         weights: ECO weights.
-        config: closed-loop settings (``use_eco`` is set per row).
+        config: closed-loop settings; each variant replaces some of its fields.
+        variants: name -> ``LoopConfig`` field changes (default: the ``DEFAULT_VARIANTS`` of
+            ``LOOP_VARIANTS``, raw, paper, scaled, paper+guard); a variant that sets only
+            ``use_eco`` ("eco") keeps `config`'s turn and guard.
 
     Returns:
-        One dict per (profile, eco) with the mean and std over seeds of the per-seed means over
-        scenes of score, rc, nc, ttc, com, plus counts, collisions and wall time.
+        One dict per (profile, variant) with the mean and std over seeds of the per-seed means
+        over scenes of score, rc, nc, ttc, com; per segment ("turning", "straight") the mean per
+        step over every step played there (score, nc, ttc, com; std over seeds) and the step
+        count; plus counts, collisions and wall time.
     """
     import time
 
     profiles = PROFILES if profiles is None else profiles
+    variants = {v: LOOP_VARIANTS[v] for v in DEFAULT_VARIANTS} if variants is None else variants
     logs = moving_logs(logs)
     scenes = stack_scenes(logs)
     scenes = Scene(*(jnp.asarray(a) for a in scenes))
     keys = jax.vmap(jax.random.key)(jnp.asarray(seeds))
     rows = []
-    for eco_on in (False, True):
-        fn = _episode_fn(dataclasses.replace(config, use_eco=eco_on), weights)
+    for variant, changes in variants.items():
+        cfg = dataclasses.replace(config, **changes)
+        fn = _episode_fn(cfg, weights)
         for name, scale in profiles.items():
             t0 = time.perf_counter()
             ep = fn(scenes, keys, scaled_profile(scale))
             ep = Episode(*(np.asarray(a) for a in ep))
             wall = time.perf_counter() - t0
-            row = {"profile": name, "scale": scale, "eco": eco_on, "scenes": len(logs)}
-            row["seeds"] = len(seeds)
+            row = {"profile": name, "scale": scale, "variant": variant, "eco": cfg.use_eco}
+            row.update(turn=cfg.turn if cfg.use_eco else "", guard=cfg.guard if cfg.use_eco else "")
+            row.update(scenes=len(logs), seeds=len(seeds))
             for f in ("score", "rc", "nc", "ttc", "com"):
                 per_seed = getattr(ep, f).mean(axis=0)  # (seeds,) mean over scenes
                 row[f] = float(per_seed.mean())
                 row[f + "_std"] = float(per_seed.std())
+            row.update(_segment_means(ep.segments))
             row["collisions"] = int(ep.collided.sum())
             row["off_route"] = int(ep.off_route.sum())
             row["completed"] = float(ep.completed.mean())
             row["wall_s"] = wall
             rows.append(row)
-    rows.sort(key=lambda r: (list(profiles).index(r["profile"]), r["eco"]))
+    order = list(variants)
+    rows.sort(key=lambda r: (list(profiles).index(r["profile"]), order.index(r["variant"])))
     return rows
+
+
+def _segment_means(segments: np.ndarray) -> dict:
+    """Per-step means on turning / straight steps from (scenes, seeds, 2, 5) segment sums."""
+    out = {}
+    per_seed = segments.sum(axis=0)  # (seeds, 2, 5)
+    pooled = per_seed.sum(axis=0)  # (2, 5)
+    for i, seg in enumerate(SEGMENTS):
+        count = pooled[i, 4]
+        out[f"{seg}_steps"] = int(count)
+        seed_means = per_seed[:, i, :4] / np.maximum(per_seed[:, i, 4:5], 1.0)
+        for j, f in enumerate(("score", "nc", "ttc", "com")):
+            out[f"{seg}_{f}"] = float(pooled[i, j] / max(count, 1.0))
+            out[f"{seg}_{f}_std"] = float(seed_means[:, j].std())
+    return out
 
 
 def format_table(rows: list[dict]) -> str:
     """Plain-text table of ``run_closed_loop_table`` rows (mean +/- std over seeds)."""
-    head = f"{'profile':<9}{'ECO':<5}{'HD-score':>16}{'RC':>16}{'NC':>16}{'TTC':>16}{'COM':>16}"
-    head += f"{'coll':>6}{'off':>5}{'wall s':>8}"
+    head = f"{'profile':<9}{'variant':<13}{'HD-score':>16}{'RC':>16}{'NC':>16}{'TTC':>16}"
+    head += f"{'COM':>16}{'turn step':>11}{'turn COM':>10}{'n':>6}{'str. step':>11}"
+    head += f"{'str. COM':>10}{'n':>6}{'coll':>6}{'off':>5}{'wall s':>8}"
     lines = [head, "-" * len(head)]
     for r in rows:
         cells = "".join(
             f"{r[f]:>9.3f} +/-{r[f + '_std']:.3f}" for f in ("score", "rc", "nc", "ttc", "com")
         )
+        segs = "".join(
+            f"{r[seg + '_score']:>11.3f}{r[seg + '_com']:>10.3f}{r[seg + '_steps']:>6d}"
+            for seg in SEGMENTS
+        )
         lines.append(
-            f"{r['profile']:<9}{'yes' if r['eco'] else 'no':<5}{cells}"
+            f"{r['profile']:<9}{r['variant']:<13}{cells}{segs}"
             f"{r['collisions']:>6}{r['off_route']:>5}{r['wall_s']:>8.1f}"
         )
     lines.append(
         "HD-score = RC * mean_t NC (5 TTC + 2 COM) / 7; no drivable-area term (no map in the logs)."
+    )
+    lines.append(
+        "turn / str. step: mean step score NC (5 TTC + 2 COM) / 7 over the steps played on turning"
+        f" / straight segments (route heading leaves +-{TURN_HEADING:g} rad within the plan"
+        " horizon); n: those steps."
     )
     return "\n".join(lines)
 
@@ -436,6 +508,8 @@ def burden_replay(
     stride: float = 0.5,
     weights: Weights = Weights(),
     control_period: float = CONTROL_PERIOD,
+    turn: str = "paper",
+    guard: str | None = None,
 ) -> BurdenReplay:
     """The paper's controller-burden replay on real windows with emulated plans.
 
@@ -451,6 +525,7 @@ def burden_replay(
         n: plan waypoints; k: history poses; stride: seconds between windows.
         weights: ECO weights.
         control_period: how long the first input is held, seconds.
+        turn, guard: ``refine``'s turn-penalty variant and do-no-harm guard.
 
     Returns:
         BurdenReplay with P = windows x samples pairs.
@@ -470,7 +545,7 @@ def burden_replay(
     plans = np.asarray(plans).reshape(-1, n, 3)
     rep = lambda a: np.repeat(a, samples, axis=0)  # noqa: E731
     hist, mask, state = rep(hist), rep(mask), rep(state)
-    eco = refine(plans, hist, mask, weights=weights, dt=PLAN_DT).poses
+    eco = refine(plans, hist, mask, weights=weights, dt=PLAN_DT, turn=turn, guard=guard).poses
     fn = jax.jit(
         jax.vmap(
             lambda p, v, d: burden.controller_burden(

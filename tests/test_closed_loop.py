@@ -101,9 +101,32 @@ def test_history_buffer_matches_history_from_log(x64):
 def test_format_table():
     row = {f: 0.5 for f in ("score", "rc", "nc", "ttc", "com")}
     row.update({f + "_std": 0.1 for f in ("score", "rc", "nc", "ttc", "com")})
-    row.update(profile="default", eco=True, collisions=0, off_route=1, wall_s=2.0)
+    row.update(profile="default", variant="paper+guard", eco=True, collisions=0, off_route=1)
+    row.update(wall_s=2.0)
+    for seg in cl.SEGMENTS:
+        row.update({f"{seg}_{f}": 0.25 for f in ("score", "nc", "ttc", "com")})
+        row[f"{seg}_steps"] = 7
     text = cl.format_table([row])
     assert "HD-score" in text and "default" in text and "drivable" in text
+    assert "paper+guard" in text and "turn step" in text and "str. COM" in text
+
+
+def test_is_turning_is_a_heading_threshold():
+    f = np.zeros((3, 6, 3))
+    f[1, 3, 2] = cl.TURN_HEADING  # inclusive bound
+    f[2, :, 2] = -0.5 * cl.TURN_HEADING + np.array([0, 0, 0, 0, 0, 2 * np.pi])  # wrapped
+    np.testing.assert_array_equal(cl.is_turning(f), [False, True, False])
+
+
+def test_segment_means_pool_steps_over_scenes_and_seeds():
+    seg = np.zeros((2, 3, 2, 5))  # (scenes, seeds, turning / straight, fields)
+    seg[0, :, 0] = [1.0, 2.0, 2.0, 1.0, 2.0]  # 2 turning steps of score 0.5 per seed
+    seg[1, :, 1] = [3.0, 4.0, 4.0, 0.0, 4.0]  # 4 straight steps of score 0.75 per seed
+    out = cl._segment_means(seg)
+    assert out["turning_steps"] == 6 and out["straight_steps"] == 12
+    assert out["turning_score"] == pytest.approx(0.5) and out["straight_score"] == 0.75
+    assert out["turning_com"] == 0.5 and out["straight_com"] == 0.0
+    assert out["turning_score_std"] == 0.0
 
 
 @functools.cache
@@ -127,3 +150,14 @@ def test_perfect_policy_completes_real_scene(x64):
     route = np.asarray(log.ego_pose)[:, :2]
     dist = np.min(np.linalg.norm(played[:, None] - route[None], axis=-1), axis=1)
     assert dist.max() < 1.0
+    # turning / straight segments split the steps; their sums are the episode's
+    seg = np.asarray(ep.segments)
+    assert seg[:, 4].sum() == int(ep.steps) and seg[0, 4] > 0 and seg[1, 4] > 0
+    np.testing.assert_allclose(seg[:, 1:4].sum(0) / int(ep.steps), [ep.nc, ep.ttc, ep.com])
+    # recount: the logged route at the step times (the perfect policy stays on it, tau ~ t)
+    t = cl.CONTROL_PERIOD * np.arange(int(ep.steps))
+    theta = np.unwrap(np.asarray(log.ego_pose)[:, 2])
+    ahead = [np.interp(tj + 0.5 * np.arange(1, 7), log.times, theta) for tj in t]
+    now = np.interp(t, log.times, theta)
+    turning = np.abs(np.asarray(ahead) - now[:, None]).max(-1) >= cl.TURN_HEADING
+    assert abs(int(turning.sum()) - int(seg[0, 4])) <= 2

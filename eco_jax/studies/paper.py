@@ -29,15 +29,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.stats
 
-from . import emulate, metrics, operators
-from .boundary import ENDS, STARTS, Boundary, make_problem
-from .control import burden
-from .cost import Weights, eco_objective
-from .data.logs import windows_from_log
-from .refine import refine
-from .solvers import gauss_newton, lbfgs
+from .. import emulate, metrics, operators
+from ..boundary import ENDS, STARTS, Boundary, make_problem
+from ..control import burden
+from ..cost import Weights, eco_objective
+from ..data.logs import windows_from_log
+from ..refine import refine
+from ..solvers import gauss_newton, lbfgs
+from .correlation import spearman
 
 PAPER_WEIGHTS = Weights(3.0, 8.0, 0.05)
 SWEEP_FACTORS = (1.0 / 3.0, 1.0, 3.0)  # x each paper weight
@@ -70,6 +70,9 @@ class StudyConfig:
         com_limits: HUGSIM COM limits preset.
         solver: ``refine`` solver ("lm" or "lbfgs").
         dtype: "float64" or "float32".
+        turn: ``refine``'s turn-penalty variant ("paper", "scaled", "none").
+        guard: ``refine``'s do-no-harm guard (None or "deficit", at `limits`), for the studies
+            that call ``refine`` (the boundary ablation runs its own solves, unguarded).
     """
 
     n: int = 6
@@ -84,6 +87,13 @@ class StudyConfig:
     com_limits: str = "hugsim"
     solver: str = "lm"
     dtype: str = "float64"
+    turn: str = "paper"
+    guard: str | None = None
+
+
+def _variant(config: StudyConfig) -> dict:
+    """The ``refine`` keywords of the objective variant and the guard."""
+    return dict(turn=config.turn, guard=config.guard, limits=config.limits)
 
 
 class StudyInputs(NamedTuple):
@@ -233,7 +243,10 @@ def weight_sweep(
         w = Weights(
             *(jnp.broadcast_to(jnp.asarray(v, plans.dtype)[:, None, None], shape) for v in grid)
         )
-        res = refine(x0, h, m, weights=w, dt=config.dt, solver=config.solver, dtype=config.dtype)
+        res = refine(
+            x0, h, m, weights=w, dt=config.dt, solver=config.solver, dtype=config.dtype,
+            **_variant(config),
+        )  # fmt: skip
         arrays = _np(_scores(x0, res.poses, h, m, inputs.future, config))
         moved = jnp.max(jnp.linalg.norm(res.poses[..., :2] - x0[..., :2], axis=-1), axis=-1)
     arrays.update(
@@ -278,7 +291,9 @@ def multi_sample(
     with _precision(config.dtype):
         plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
         h, m = _broadcast(inputs, plans.shape[:2], plans.dtype)
-        res = refine(plans, h, m, weights=weights, dt=config.dt, solver=config.solver)
+        res = refine(
+            plans, h, m, weights=weights, dt=config.dt, solver=config.solver, **_variant(config)
+        )
         lim = config.limits
         single = metrics.violations(plans, h, m, config.dt, lim).any
         mean = metrics.violations(metrics.mean_plan(plans), h[:, 0], m[:, 0], config.dt, lim).any
@@ -306,30 +321,32 @@ def _solver_config(solver):
     )
 
 
-def _solve_problem(problem, weights, config):
+def _solve_problem(problem, weights, config, turn):
     """One ECO solve on a prepared Problem, reverted when not finite or worse (as ``refine``)."""
     ref = problem.ref
-    j0 = eco_objective(ref, problem, weights)
+    j0 = eco_objective(ref, problem, weights, turn=turn)
     if isinstance(config, gauss_newton.GaussNewtonConfig):
-        res = gauss_newton.solve(ref, problem, weights, config)
+        res = gauss_newton.solve(ref, problem, weights, config, turn=turn)
     else:
-        res = lbfgs.solve(ref, problem, weights, config)
-    j1 = eco_objective(res.x, problem, weights)
+        res = lbfgs.solve(ref, problem, weights, config, turn=turn)
+    j1 = eco_objective(res.x, problem, weights, turn=turn)
     keep = jnp.isfinite(j1) & jnp.all(jnp.isfinite(res.x)) & (j1 <= j0)
     return jnp.where(keep, res.x, ref), res.num_steps
 
 
-@functools.partial(jax.jit, static_argnames=("config",))
-def _solve_variants(plans, history, mask, weights, config):
+@functools.partial(jax.jit, static_argnames=("config", "turn"))
+def _solve_variants(plans, history, mask, weights, dt, config, turn="paper"):
     """All four boundary variants of every plan as stacked masks, one compiled solve."""
     variants = [Boundary(s, e) for s in STARTS for e in ENDS]
     problems = [
-        jax.vmap(lambda r, hh, mm, b=b: make_problem(r, hh, mm, b))(plans, history, mask)
+        jax.vmap(lambda r, hh, mm, b=b: make_problem(r, hh, mm, b, dt=dt))(plans, history, mask)
         for b in variants
     ]
     stacked = jax.tree.map(lambda *xs: jnp.concatenate(xs), *problems)
     chunk = 8 if isinstance(config, gauss_newton.GaussNewtonConfig) else 1
-    x, steps = jax.lax.map(lambda p: _solve_problem(p, weights, config), stacked, batch_size=chunk)
+    x, steps = jax.lax.map(
+        lambda p: _solve_problem(p, weights, config, turn), stacked, batch_size=chunk
+    )
     v = len(variants)
     return x.reshape((v,) + plans.shape), steps.reshape((v,) + plans.shape[:1])
 
@@ -351,8 +368,9 @@ def boundary_ablation(
         flat = plans.reshape((w * s,) + plans.shape[2:])
         wts = Weights(*(jnp.asarray(v, plans.dtype) for v in weights))
         x, steps = _solve_variants(
-            flat, h.reshape(w * s, -1, 3), m.reshape(w * s, -1), wts, _solver_config(config.solver)
-        )
+            flat, h.reshape(w * s, -1, 3), m.reshape(w * s, -1), wts,
+            jnp.asarray(config.dt, plans.dtype), _solver_config(config.solver), config.turn,
+        )  # fmt: skip
         x = x.reshape((len(variants), w, s) + plans.shape[2:])
         x0 = jnp.broadcast_to(plans, x.shape)
         hv, mv = _broadcast(inputs, x.shape[:3], plans.dtype)
@@ -457,7 +475,9 @@ def operator_ladder(
             jnp.asarray(inputs.t_now, dtype),
             dt=config.dt,
         )
-        eco = refine(plans, h, m, weights=weights, dt=config.dt, solver=config.solver).poses
+        eco = refine(
+            plans, h, m, weights=weights, dt=config.dt, solver=config.solver, **_variant(config)
+        ).poses
         out = jnp.concatenate([plans[None], base, eco[None]])
         x0 = jnp.broadcast_to(plans, out.shape)
         hv, mv = _broadcast(inputs, out.shape[:3], dtype)
@@ -487,7 +507,8 @@ def deficit_law(
 
     Returns:
         StudyResult, one row per profile (base deficit, after, improvement = base - after,
-        COM before / after); arrays (P, W, S); notes give Spearman rho and p (scipy.stats).
+        COM before / after); arrays (P, W, S); notes give Spearman rho and p
+        (``studies.correlation.spearman``).
     """
     with _precision(config.dtype):
         stacked = jax.tree.map(
@@ -495,12 +516,14 @@ def deficit_law(
         )
         plans = jax.vmap(lambda prof: _emulate(inputs, config, prof))(stacked)
         h, m = _broadcast(inputs, plans.shape[:3], plans.dtype)
-        res = refine(plans, h, m, weights=weights, dt=config.dt, solver=config.solver)
+        res = refine(
+            plans, h, m, weights=weights, dt=config.dt, solver=config.solver, **_variant(config)
+        )
         arrays = _np(_scores(plans, res.poses, h, m, inputs.future, config))
     base = arrays["deficit_before"].mean(axis=(1, 2))
     after = arrays["deficit_after"].mean(axis=(1, 2))
     gain = base - after
-    rho, p = scipy.stats.spearmanr(base, gain)
+    rho, p = spearman(base, gain)
     arrays.update(base=base, after=after, improvement=gain, rho=np.asarray(rho), p=np.asarray(p))
     rows = [
         (name, float(base[i]), float(after[i]), float(gain[i]))
