@@ -168,10 +168,10 @@ def default_proxy(dt: float = DEFAULT_DT, **kwargs) -> ProxyFn:
     return fn
 
 
-def _mean_proxy(log_w, ds_arrays, proxy_fn, solver):
+def _mean_proxy(log_w, ds_arrays, proxy_fn, solver, turn="paper", dt=DEFAULT_DT):
     plans, hist, mask, scene = ds_arrays
     w = Weights(*jnp.exp(log_w))
-    poses = refine(plans, hist, mask, weights=w, solver=solver).poses
+    poses = refine(plans, hist, mask, weights=w, solver=solver, turn=turn, dt=dt).poses
     return jnp.mean(jax.vmap(proxy_fn)(poses, scene))
 
 
@@ -224,6 +224,8 @@ def fit_weights(
     *,
     init: Weights = PAPER_WEIGHTS,
     solver="lm",
+    turn: str = "paper",
+    dt: float = DEFAULT_DT,
 ) -> FitResult:
     """Maximise the mean proxy of the refined plans over (log w_s, log w_c, log w_d).
 
@@ -237,13 +239,18 @@ def fit_weights(
         steps: optimizer steps (each costs one value-and-gradient evaluation).
         init: starting weights (default the paper's).
         solver: refine's solver ("lm", the default, "lbfgs", or a solver config).
+        turn: refine's turn-penalty variant ("paper", "scaled", "none"; with "none" w_c has no
+            effect and its gradient is 0).
+        dt: waypoint period, seconds (read by ``turn="scaled"``).
 
     Returns:
         FitResult; `weights` is the best iterate seen (see the module note on gate switches).
     """
     optimizer = optax.adam(0.1) if optimizer is None else optimizer
     arrays = _arrays(dataset)
-    value_and_grad = jax.jit(jax.value_and_grad(lambda lw: -_mean_proxy(lw, arrays, proxy, solver)))
+    value_and_grad = jax.jit(
+        jax.value_and_grad(lambda lw: -_mean_proxy(lw, arrays, proxy, solver, turn, dt))
+    )
     t0 = time.perf_counter()
     log_w = jnp.log(jnp.asarray([float(v) for v in init]))
     state = optimizer.init(log_w)
@@ -292,11 +299,17 @@ def weight_grid(size: int = 3, span: float = 4.0, center: Weights = PAPER_WEIGHT
 
 
 def grid_search(
-    dataset: ProxyDataset, proxy: ProxyFn, grid: np.ndarray, *, solver="lm"
+    dataset: ProxyDataset,
+    proxy: ProxyFn,
+    grid: np.ndarray,
+    *,
+    solver="lm",
+    turn: str = "paper",
+    dt: float = DEFAULT_DT,
 ) -> GridResult:
     """Evaluate the training mean proxy at every grid cell (one compile, G evaluations)."""
     arrays = _arrays(dataset)
-    value = jax.jit(lambda lw: _mean_proxy(lw, arrays, proxy, solver))
+    value = jax.jit(lambda lw: _mean_proxy(lw, arrays, proxy, solver, turn, dt))
     t0 = time.perf_counter()
     scores = np.asarray([float(value(jnp.log(jnp.asarray(g)))) for g in grid])
     best = int(np.argmax(scores))
@@ -327,12 +340,14 @@ def evaluate(
     *,
     dt: float = DEFAULT_DT,
     solver="lm",
+    turn: str = "paper",
     **score_kwargs,
 ) -> Evaluation:
-    """Refine `dataset` with `weights` and report the proxy, hard score, COM and deficit."""
+    """Refine `dataset` with `weights` (and the turn variant `turn`) and report the proxy, hard
+    score, COM and deficit."""
     plans, hist, mask, scene = _arrays(dataset)
     w = Weights(*(jnp.asarray(float(v)) for v in weights))
-    poses = refine(plans, hist, mask, weights=w, solver=solver).poses
+    poses = refine(plans, hist, mask, weights=w, solver=solver, turn=turn, dt=dt).poses
     soft = jax.vmap(proxy_fn)(poses, scene)
     hard = jax.vmap(lambda p, s: proxy.hd_score(p, s, dt=dt, **score_kwargs))(poses, scene)
     return Evaluation(
@@ -370,6 +385,7 @@ def run_tune(
     grid_span: float = 4.0,
     dt: float = DEFAULT_DT,
     max_agents: int = 16,
+    turn: str = "paper",
 ) -> tuple[TuneReport, str]:
     """Fit the weights on the training logs, grid-search them, evaluate all on held-out logs.
 
@@ -385,6 +401,7 @@ def run_tune(
         grid_span: the grid scales w_c and w_d by grid_span^(-1 .. 1).
         dt: waypoint period, seconds.
         max_agents: agents kept per window.
+        turn: refine's turn-penalty variant for every solve ("paper", "scaled", "none").
 
     Returns:
         (TuneReport, a printable table).
@@ -396,15 +413,15 @@ def run_tune(
     if train.num_rows == 0 or test.num_rows == 0:
         raise ValueError(f"held_out={list(held_out)} leaves an empty split of {ds.log_names}")
     fn = default_proxy(dt)
-    fit = fit_weights(train, fn, optax.adam(learning_rate), steps)
-    grid = grid_search(train, fn, weight_grid(grid_size, grid_span))
+    fit = fit_weights(train, fn, optax.adam(learning_rate), steps, turn=turn, dt=dt)
+    grid = grid_search(train, fn, weight_grid(grid_size, grid_span), turn=turn, dt=dt)
     paper_train = float(fit.scores[0])
     report = TuneReport(
         fit=fit,
         grid=grid,
-        paper=evaluate(test, fn, PAPER_WEIGHTS, dt=dt),
-        grid_eval=evaluate(test, fn, grid.weights, dt=dt),
-        tuned=evaluate(test, fn, fit.weights, dt=dt),
+        paper=evaluate(test, fn, PAPER_WEIGHTS, dt=dt, turn=turn),
+        grid_eval=evaluate(test, fn, grid.weights, dt=dt, turn=turn),
+        tuned=evaluate(test, fn, fit.weights, dt=dt, turn=turn),
         paper_train=paper_train,
         train_rows=train.num_rows,
         test_rows=test.num_rows,
