@@ -49,12 +49,14 @@ feasible arcs (2-35 m/s x 0-3.5 m/s^2, 102 per N): "paper" raised the deficit of
 "none". Recorded futures of all 12 shared logs (1,394 windows): "paper" raised the deficit of
 4.7 % (KITTI-00 6.7 %), "scaled" of none. Noisy plans (emulated, urban <= 12 m/s, 4,748):
 deficit 0.47 -> 0.061 "paper", 0.046 "scaled" and "none"; dADE -0.07 / -0.16 / -0.16 m. Noisy
-arcs at >= 15 m/s: 0.37 -> 0.63 "paper", 0.00 "scaled" and "none". The alternatives (the sin
-hinge; a hinge on the implied lateral acceleration (|a| + |b|) / (2 dt) * |phi| / dt against
-4.89 m/s^2, which never opened on these sets) matched "scaled" to within 0.003 in deficit and
-1 cm in ADE everywhere else. No turn term measurably beat "none" on the deficit, ADE or the
-controller-burden replay; "scaled" is the turn term that cannot distort a feasible plan, and
-"none" is an equally documented choice.
+arcs at >= 15 m/s: 0.37 -> 0.63 "paper", 0.00 "scaled" and "none". Controller-burden replay
+(2,594 moving pairs): iLQR tracking cost 9.57 -> 8.22 "paper", 7.40 "scaled" and "none";
+steer-rate saturation 1.9 % -> 2.6 / 2.4 / 2.4 %. The alternatives (the sin hinge; a hinge on
+the implied lateral acceleration (|a| + |b|) / (2 dt) * |phi| / dt against 4.89 m/s^2, which
+never opened on these sets) matched "scaled" to within 0.003 in deficit and 1 cm in ADE
+everywhere else. No turn term measurably beat "none" on the deficit, ADE or the burden replay:
+"scaled" is the turn term that cannot distort a feasible plan, and "none" is an equally
+documented choice.
 
 Every term is written once as a residual; the scalar is the sum of squares, and Gauss-Newton
 stacks sqrt(w) * r (``residuals``). Each turn variant also gives its residual's analytic partials
@@ -256,9 +258,12 @@ def turn_curvature(
     """Second partials of the turn residual (``turn_parts``) w.r.t. the chords, gate fixed.
 
     "paper": c is bilinear, so only h_ab = s [[0, 1], [-1, 0]] is nonzero.
-    "scaled": phi = angle(b) - angle(a), so h_ab = 0, h_aa = -s H(a), h_bb = s H(b) with
-    H(v) = [[2 v_x v_y, v_y^2 - v_x^2], [v_y^2 - v_x^2, -2 v_x v_y]] / |v|^4 the Hessian of
-    angle(v) and s as in ``turn_parts``.
+    "scaled": r = f_a f_b h with phi = angle(b) - angle(a) (``turn_parts``), so
+    h_aa = f_b (h Hess f_a + grad f_a grad_a h^T + grad_a h grad f_a^T + f_a Hess_a h),
+    h_bb alike, h_ab = h grad f_a grad f_b^T + f_b grad f_a grad_b h^T + f_a grad_a h grad f_b^T,
+    where Hess f_a = 4 f_a'' a a^T + 2 f_a' I, Hess_a h = -sigma H(a), Hess_b h = sigma H(b) and
+    H(v) = [[2 v_x v_y, v_y^2 - v_x^2], [v_y^2 - v_x^2, -2 v_x v_y]] / |v|^4 is the Hessian of
+    angle(v); every product is formed with finite coefficients (``_Scaled``).
     """
     cross, dot, aa, bb, long = _chords_gate(a, b, mask)
     zero, one = jnp.zeros_like(cross), jnp.ones_like(cross)
