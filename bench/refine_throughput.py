@@ -74,6 +74,45 @@ def time_refine(plans, hist, mask, solver, dtype, repeats, turn="paper"):
     return res, max(first - warm, 0.0), warm
 
 
+def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver):
+    """Time one (turn, B, N, dtype) cell and print its table row."""
+    j_ref, t_ref, scipy_ms = ref
+    rtol = 1e-6 if dtype == "float64" else 1e-4
+    if b == 1:  # warm latency: one plan per call, the closed-loop use
+        _, comp, _ = time_refine(plans[:1], hist[:1], mask[:1], solver, dtype, 1, turn)
+        lat, m = [], min(20, k)
+        for r in range(4):  # the first pass warms up; then 3 passes over m plans
+            for i in range(m):
+                t0 = time.perf_counter()
+                eco.refine(plans[i], hist[i], mask[i], solver=solver, dtype=dtype, turn=turn)
+                if r:
+                    lat.append(time.perf_counter() - t0)
+        warm = float(np.median(lat))
+        ref_one = float(np.median(t_ref[:m]))
+        res = eco.refine(plans[:k], hist[:k], mask[:k], solver=solver, dtype=dtype, turn=turn)
+        agree = np.mean(res.objective <= j_ref + rtol * np.abs(j_ref))
+        print(
+            f"| {turn} | 1 (latency) | {n} | {dtype} | {comp:.1f} | {warm * 1e6:.0f} "
+            f"| {1 / warm:.0f} | {np.median(res.iterations):.0f}/"
+            f"{res.iterations.max()} | {ref_one * 1e3:.2f} | {ref_one / warm:.1f} "
+            f"| {agree * 100:.1f}% |",
+            flush=True,
+        )
+        return
+    repeats = 3 if b <= 4096 else 1
+    res, comp, warm = time_refine(plans[:b], hist[:b], mask[:b], solver, dtype, repeats, turn)
+    per = warm / b
+    kk = min(k, b)
+    obj = res.objective[:kk]
+    agree = np.mean(obj <= j_ref[:kk] + rtol * np.abs(j_ref[:kk]))
+    print(
+        f"| {turn} | {b} | {n} | {dtype} | {comp:.1f} | {per * 1e6:.1f} "
+        f"| {1 / per:.0f} | {np.median(res.iterations):.0f}/{res.iterations.max()} "
+        f"| {scipy_ms:.2f} | {scipy_ms * 1e-3 / per:.0f} | {agree * 100:.1f}% |",
+        flush=True,
+    )
+
+
 def scipy_reference(plans, hist, mask, turn="paper"):
     out, times = [], []
     for i in range(len(plans)):
@@ -130,62 +169,26 @@ def main(argv=None) -> int:
     )
     print(head)
     print("|" + "---|" * 11)
-    for n, turn in ((n, t) for n in args.ns for t in args.turns):
+    for n in args.ns:
         plans, hist, mask = load_plans(n, max(args.sizes))
         k = min(args.scipy_plans, len(plans))
-        j_ref, it_ref, t_ref = scipy_reference(plans[:k], hist[:k], mask[:k], turn)
-        scipy_ms = float(np.mean(t_ref)) * 1e3
-        print(
-            f"| {turn} | scipy | {n} | float64 | - | {scipy_ms * 1e3:.0f} | {1e3 / scipy_ms:.0f} "
-            f"| {np.median(it_ref):.0f}/{it_ref.max()} | {scipy_ms:.2f} | 1 | - |",
-            flush=True,
-        )
+        refs = {}
+        for turn in args.turns:
+            j_ref, it_ref, t_ref = scipy_reference(plans[:k], hist[:k], mask[:k], turn)
+            scipy_ms = float(np.mean(t_ref)) * 1e3
+            refs[turn] = j_ref, t_ref, scipy_ms
+            print(
+                f"| {turn} | scipy | {n} | float64 | - | {scipy_ms * 1e3:.0f} "
+                f"| {1e3 / scipy_ms:.0f} | {np.median(it_ref):.0f}/{it_ref.max()} "
+                f"| {scipy_ms:.2f} | 1 | - |",
+                flush=True,
+            )
+        # the variants of one (dtype, B) run back to back: on a shared machine only ratios
+        # measured close together mean anything
         for dtype in args.dtypes:
-            rtol = 1e-6 if dtype == "float64" else 1e-4
             for b in args.sizes:
-                if b == 1:  # warm latency: one plan per call, the closed-loop use
-                    res, comp, _ = time_refine(
-                        plans[:1], hist[:1], mask[:1], args.solver, dtype, 1, turn
-                    )
-                    lat, m = [], min(20, k)
-                    for r in range(4):  # the first pass warms up; then 3 passes over m plans
-                        for i in range(m):
-                            t0 = time.perf_counter()
-                            eco.refine(
-                                plans[i], hist[i], mask[i], solver=args.solver, dtype=dtype,
-                                turn=turn,
-                            )  # fmt: skip
-                            if r:
-                                lat.append(time.perf_counter() - t0)
-                    warm = float(np.median(lat))
-                    ref_one = float(np.median(t_ref[:m]))
-                    res = eco.refine(
-                        plans[:k], hist[:k], mask[:k], solver=args.solver, dtype=dtype, turn=turn
-                    )
-                    agree = np.mean(res.objective <= j_ref + rtol * np.abs(j_ref))
-                    print(
-                        f"| {turn} | 1 (latency) | {n} | {dtype} | {comp:.1f} | {warm * 1e6:.0f} "
-                        f"| {1 / warm:.0f} | {np.median(res.iterations):.0f}/"
-                        f"{res.iterations.max()} | {ref_one * 1e3:.2f} | {ref_one / warm:.1f} "
-                        f"| {agree * 100:.1f}% |",
-                        flush=True,
-                    )
-                    continue
-                repeats = 3 if b <= 4096 else 1
-                res, comp, warm = time_refine(
-                    plans[:b], hist[:b], mask[:b], args.solver, dtype, repeats, turn
-                )
-                per = warm / b
-                kk = min(k, b)
-                obj = res.objective[:kk]
-                agree = np.mean(obj <= j_ref[:kk] + rtol * np.abs(j_ref[:kk]))
-                print(
-                    f"| {turn} | {b} | {n} | {dtype} | {comp:.1f} | {per * 1e6:.1f} "
-                    f"| {1 / per:.0f} | {np.median(res.iterations):.0f}/{res.iterations.max()} "
-                    f"| {scipy_ms:.2f} "
-                    f"| {scipy_ms * 1e-3 / per:.0f} | {agree * 100:.1f}% |",
-                    flush=True,
-                )
+                for turn in args.turns:
+                    _row(turn, b, n, dtype, plans, hist, mask, k, refs[turn], args.solver)
     return 0
 
 
