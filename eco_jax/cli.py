@@ -256,6 +256,17 @@ def _add_convert(sub) -> None:
     p.set_defaults(func=cmd_convert)
 
 
+def _pick(csv: str, table: dict, what: str) -> dict | None:
+    """The entries of `table` named in the comma-separated `csv`, or None (after one line on
+    stderr) if a name is unknown."""
+    names = [n.strip() for n in csv.split(",") if n.strip()]
+    unknown = [n for n in names if n not in table]
+    if unknown:
+        print(f"eco-jax closed-loop: unknown {what}(s) {unknown}", file=sys.stderr)
+        return None
+    return {n: table[n] for n in names}
+
+
 def cmd_closed_loop(args) -> int:
     """Log-replay closed loop: raw plans and ECO's variants; optionally the controller burden."""
     _setup_jax(args.dtype)
@@ -264,18 +275,10 @@ def cmd_closed_loop(args) -> int:
     from .data import io
 
     logs = io.load_logs(args.logs, "nuscenes_*.npz") if args.logs else io.load_sample()
-    names = [p.strip() for p in args.profiles.split(",") if p.strip()]
-    unknown = [p for p in names if p not in closed_loop.PROFILES]
-    if unknown:
-        print(f"eco-jax closed-loop: unknown profile(s) {unknown}", file=sys.stderr)
+    profiles = _pick(args.profiles, closed_loop.PROFILES, "profile")
+    variants = _pick(args.variants, closed_loop.LOOP_VARIANTS, "variant")
+    if profiles is None or variants is None:
         return 2
-    profiles = {p: closed_loop.PROFILES[p] for p in names}
-    variant_names = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in variant_names if v not in closed_loop.LOOP_VARIANTS]
-    if unknown:
-        print(f"eco-jax closed-loop: unknown variant(s) {unknown}", file=sys.stderr)
-        return 2
-    variants = {v: closed_loop.LOOP_VARIANTS[v] for v in variant_names}
     config = closed_loop.LoopConfig(max_steps=args.steps, turn=args.turn, guard=args.guard)
     moving = closed_loop.moving_logs(logs)
     print(
