@@ -283,8 +283,8 @@ def cmd_closed_loop(args) -> int:
     moving = closed_loop.moving_logs(logs)
     print(
         f"eco-jax closed-loop: {len(moving)} of {len(logs)} logs (routes >= "
-        f"{closed_loop.MIN_ROUTE:.0f} m), {args.seeds} seeds, profiles {names}, "
-        f"variants {variant_names}"
+        f"{closed_loop.MIN_ROUTE:.0f} m), {args.seeds} seeds, profiles {list(profiles)}, "
+        f"variants {list(variants)}"
     )
     t0 = time.perf_counter()
     rows = closed_loop.run_closed_loop_table(

@@ -322,9 +322,7 @@ def run_episode(
 
     carry = (s0, tau0, buf0, jnp.asarray(False), jnp.zeros(5, dtype), jnp.zeros(3, bool))
     carry = carry + (jnp.zeros((), dtype), jnp.zeros((2, 5), dtype))
-    (_, _, poses, _, sums, ends, progress, segs), _ = jax.lax.scan(
-        body, carry, jnp.arange(steps)
-    )
+    (_, _, poses, _, sums, ends, progress, segs), _ = jax.lax.scan(body, carry, jnp.arange(steps))
     count = jnp.maximum(sums[4], 1.0)
     completed = ends[2]
     rc = jnp.where(completed, 1.0, jnp.clip(progress, 0.0, 1.0))

@@ -99,11 +99,20 @@ def _closed_loop(logs, quick: bool) -> dict[str, Figure]:
 
 
 def _envelope(logs, quick: bool) -> dict[str, Figure]:
-    result = studies.envelope(logs, studies.EnvelopeConfig.quick() if quick else studies.EnvelopeConfig())
+    result = studies.envelope(
+        logs, studies.EnvelopeConfig.quick() if quick else studies.EnvelopeConfig()
+    )
     return {"envelope.png": plotting.envelope_figure(result)}
 
 
-RECIPES = (_quickstart, _where_errors, _weight_sweep, _ablations, _closed_loop, _envelope)  # in doc order
+RECIPES = (
+    _quickstart,
+    _where_errors,
+    _weight_sweep,
+    _ablations,
+    _closed_loop,
+    _envelope,
+)  # in doc order
 
 
 def make_figures(outdir: str | Path, *, quick: bool = False) -> list[Path]:

@@ -129,7 +129,7 @@ def _extra_requirement_names() -> set[str]:
 
 def test_readme_names_only_extras_that_exist():
     named = {x for group in EXTRA_NAMED.findall(README) for x in group.split(",")}
-    named |= {x for g in re.findall(r'\.\[([\w,-]+)\]', README) for x in g.split(",")}
+    named |= {x for g in re.findall(r"\.\[([\w,-]+)\]", README) for x in g.split(",")}
     assert named and named <= EXTRAS, named - EXTRAS
 
 

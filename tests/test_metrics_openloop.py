@@ -102,9 +102,7 @@ def test_paired_changes_name_their_argument(name, value):
 
 @pytest.mark.parametrize(
     "name,value",
-    not_real_params(
-        raw=not_real(_GT), refined=not_real(_GT), future=not_real(_GT), scalars=()
-    ),
+    not_real_params(raw=not_real(_GT), refined=not_real(_GT), future=not_real(_GT), scalars=()),
 )
 def test_summary_names_its_argument(name, value):
     args = {"raw": _GT + 1.0, "refined": _GT + 0.5, "future": _GT, name: value}

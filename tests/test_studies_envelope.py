@@ -32,8 +32,14 @@ def _fd(seq, dt=DT):
     return v, w, a, np.diff(w) / dt, np.diff(a) / dt
 
 
-CELLS = [(8.0, 2.0, 0.0), (25.0, 1.5, 0.0), (12.0, 1.0, -2.0), (4.0, 3.5, 1.5), (30.0, 0.0, 1.5),
-         (35.0, 0.5, 1.5)]  # the last: a nearly straight arc (closed form near cancellation)
+CELLS = [
+    (8.0, 2.0, 0.0),
+    (25.0, 1.5, 0.0),
+    (12.0, 1.0, -2.0),
+    (4.0, 3.5, 1.5),
+    (30.0, 0.0, 1.5),
+    (35.0, 0.5, 1.5),
+]  # the last: a nearly straight arc (closed form near cancellation)
 
 
 @pytest.mark.parametrize("cell", CELLS, ids=lambda c: "v{:g}_alat{:g}_alon{:g}".format(*c))

@@ -1,7 +1,8 @@
 """Plotting: figures drawn from study results (computing stays in ``eco_jax.studies``).
 
 ``panels``: one kind of panel on a matplotlib ``Axes`` from plain arrays, and the colours;
-``layouts``: one ``Figure`` per study result; ``envelope``: the validity envelope's heat maps. Needs matplotlib (the ``notebooks`` extra).
+``layouts``: one ``Figure`` per study result; ``envelope``: the validity envelope's heat maps.
+Needs matplotlib (the ``notebooks`` extra).
 """
 
 from .envelope import envelope_figure as envelope_figure

@@ -1,4 +1,4 @@
-"""Drawing the validity envelope (``studies.envelope``): heat maps over speed x lateral acceleration.
+"""Drawing the validity envelope (``studies.envelope``): heat maps, speed x lateral acceleration.
 
 ``envelope_figure(result)`` lays out one row per variant and one column per score; each panel is
 ``plot_envelope_panel``: the grid's cells (speed v at the current pose, lateral acceleration

@@ -142,9 +142,9 @@ def _fixed_hessian(x: Float[Array, "N 3"], problem: Problem, weights: cost.Weigh
     """2 J^T J of every residual but the turn penalty: S, D and the pins are linear in x (their
     Jacobian has constant entries given the masks; the wrap has slope 1), so this is computed
     once per solve (the same for every turn variant)."""
-    jac = jax.jacfwd(
-        lambda v: cost.residuals(v.reshape(x.shape), problem, weights, turn="none")
-    )(x.ravel())
+    jac = jax.jacfwd(lambda v: cost.residuals(v.reshape(x.shape), problem, weights, turn="none"))(
+        x.ravel()
+    )
     return 2.0 * (jac.T @ jac)
 
 

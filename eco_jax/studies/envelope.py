@@ -215,9 +215,14 @@ def _arcs(config: EnvelopeConfig, n: int) -> list:
         )
     )(stacked)
     p, c, s = len(config.profiles), len(ok), config.samples
-    rep = lambda a: np.broadcast_to(  # noqa: E731
-        np.asarray(a)[None, :, None], (p, c, s) + np.shape(a)[1:]
-    ).reshape((-1,) + np.shape(a)[1:])
+
+    def rep(a):
+        """Broadcast a per-cell array over profiles and samples, flattened like ``stacked``."""
+        a = np.asarray(a)
+        return np.broadcast_to(a[None, :, None], (p, c, s) + a.shape[1:]).reshape(
+            (-1,) + a.shape[1:]
+        )
+
     turning = cell["lat_accel"] > 0
     perfect = _part(plan, hist, mask, plan, set="arc", n=n, cell=ok, turning=turning, **cell)
     noisy = _part(
