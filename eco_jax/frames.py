@@ -10,6 +10,7 @@ Notation
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._types import Array, Float
 from .trajectory import wrap
@@ -52,15 +53,23 @@ def from_ego(poses: Float[Array, "*b 3"], origin: Float[Array, "3"]) -> Float[Ar
     return jnp.concatenate([p, wrap(poses[..., 2:] + o[..., 2:])], axis=-1)
 
 
-@jax.jit
+def _xp(a):
+    """numpy for numpy input (no device round trip in a simulator loop), else jax.numpy."""
+    return np if isinstance(a, np.ndarray) else jnp
+
+
 def from_hugsim(plan: Float[Array, "*b n 2"]) -> Float[Array, "*b n 2"]:
-    """HUGSIM plan (x right, y forward) to the ECO ego frame (x forward, y left)."""
-    plan = jnp.asarray(plan)
-    return jnp.stack([plan[..., 1], -plan[..., 0]], axis=-1)
+    """HUGSIM plan (x right, y forward) to the ECO ego frame (x forward, y left).
+
+    numpy in, numpy out; anything else (lists, jax arrays, tracers) gives a jax array.
+    """
+    xp = _xp(plan)
+    plan = xp.asarray(plan)
+    return xp.stack([plan[..., 1], -plan[..., 0]], axis=-1)
 
 
-@jax.jit
 def to_hugsim(plan: Float[Array, "*b n 2"]) -> Float[Array, "*b n 2"]:
     """Inverse of ``from_hugsim``: ECO ego frame to HUGSIM's x-right / y-forward."""
-    plan = jnp.asarray(plan)
-    return jnp.stack([-plan[..., 1], plan[..., 0]], axis=-1)
+    xp = _xp(plan)
+    plan = xp.asarray(plan)
+    return xp.stack([-plan[..., 1], plan[..., 0]], axis=-1)

@@ -179,9 +179,8 @@ def test_alpasim_consistent_plan_is_a_fixed_point():
 
 def test_pad_log_leaves_the_history_unchanged_and_bounds_compiles(x64):
     """Padding the egomotion buffer changes no history value (real nuScenes log) and keeps the
-    jitted history code to a few buffer shapes over a long episode."""
+    adapter's compiled step to a few egomotion buffer shapes over a long episode."""
     from eco_jax.adapters._pad import pad_log
-    from eco_jax.data import logs
 
     from . import helpers
 
@@ -195,9 +194,9 @@ def test_pad_log_leaves_the_history_unchanged_and_bounds_compiles(x64):
             b = eco.history_from_log(pt, pp, t_now, K=2, dt=0.5)
             np.testing.assert_array_equal(np.asarray(a[1]), np.asarray(b[1]))
             np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-12)
-    before = logs._history._cache_size()
     ad = AlpasimAdapter()
+    shapes = set()
     for j in range(200):  # 20 s of 10 Hz egomotion: buffer lengths 1 .. its bound
         ad.submit_egomotion(10**15 + j * 100_000, [j * 0.5, 0.0, 1.5], quaternion_from_yaw(0.0))
-        ad._ego_at(10**15 + j * 100_000)
-    assert logs._history._cache_size() - before <= 4
+        shapes.add(ad._log(10**15 + j * 100_000)[0].shape)  # the compiled step's log shape
+    assert len(shapes) <= 4, shapes

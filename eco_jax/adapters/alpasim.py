@@ -18,15 +18,20 @@ Notation
                      (cos(yaw / 2), 0, 0, sin(yaw / 2))
 """
 
+import contextlib
+import functools
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ..boundary import Boundary
+from ..boundary import Boundary, check_boundary
 from ..cost import Weights, check_turn
-from ..data.logs import history_from_log, interpolate_poses
+from ..data.logs import _history, interpolate_poses
 from ..frames import from_ego, to_ego
-from ..refine import check_guard, refine
+from ..metrics.deficit import Limits, limits_preset
+from ..refine import _solve_batch, _solver_config, check_guard
 from ..trajectory import wrap
 from ._pad import pad_log
 
@@ -102,6 +107,15 @@ class AlpasimAdapter:
         self.k, self.dt, self.keep_s = int(k), float(dt), float(keep_s)
         self.weights, self.boundary, self.solver, self.dtype = weights, boundary, solver, dtype
         self.turn, self.guard = check_turn(turn), check_guard(guard)
+        if dtype not in ("float64", "float32"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+        self.boundary = check_boundary(Boundary(*boundary))
+        self._config = _solver_config(solver)
+        f = np.dtype(dtype)
+        self._weights = Weights(*(np.asarray(w, f) for w in weights))
+        if any(w.shape != () or not np.isfinite(w) or w < 0 for w in self._weights):
+            raise ValueError(f"weights must be finite scalars >= 0, got {weights}")
+        self._limits = Limits(*(np.asarray(v, f) for v in limits_preset("paper")))
         self._t: list[int] = []
         self._q: list[np.ndarray] = []
 
@@ -118,24 +132,27 @@ class AlpasimAdapter:
             self._t.pop(0)
             self._q.pop(0)
 
-    def _ego_at(self, now_us: int):
+    def _log(self, now_us: int) -> tuple[np.ndarray, np.ndarray]:
+        """The kept egomotion, seconds relative to `now_us`, padded (``_pad``)."""
         if not self._t:
             raise ValueError("no egomotion submitted before refine")
         times = (np.asarray(self._t, np.int64) - now_us) * US  # seconds relative to now
-        poses = np.stack(self._q)
         if times[-1] < -1e-6 or times[0] > 1e-6:
             raise ValueError(
                 f"now = {now_us} us lies outside the egomotion [{self._t[0]}, {self._t[-1]}] us"
             )
-        if len(times) == 1:
-            return poses[0], np.zeros((self.k, 3)), np.zeros(self.k, bool)
-        times, poses = pad_log(times, poses)  # a few buffer shapes, compiled once each
-        origin = np.asarray(interpolate_poses(times, poses, np.zeros(1))[0][0])
-        hist, mask = history_from_log(times, poses, 0.0, K=self.k, dt=self.dt)
-        return origin, np.asarray(hist), np.asarray(mask)
+        return pad_log(times, np.stack(self._q))  # a few buffer shapes, compiled once each
+
+    def _precision(self):
+        x64 = self.dtype == "float64" and not jax.config.jax_enable_x64
+        return jax.enable_x64(True) if x64 else contextlib.nullcontext()
 
     def refine(self, plan: Trajectory, now_us: int) -> Trajectory:
         """Refine a driver trajectory at time `now_us` (see the module Notation).
+
+        One compiled call does everything after the input checks (``_step``: the pose at now,
+        the history, the frame change, the resampling, ECO, the way back), so a call costs one
+        dispatch; it compiles once per (egomotion buffer, plan length, ECO horizon) shape.
 
         Args:
             plan: the driver's poses, world frame, increasing microsecond timestamps.
@@ -150,29 +167,22 @@ class AlpasimAdapter:
         if ts.ndim != 1 or len(ts) < 1 or np.any(np.diff(ts) <= 0):
             raise ValueError(f"plan.timestamps_us must be increasing (M,), got {ts}")
         now_us = int(now_us)
-        origin, hist, mask = self._ego_at(now_us)
+        times, poses = self._log(now_us)
         keep = ts > now_us
         rel = (ts - now_us) * US  # s
         world = _ground(plan)
+        if not (np.isfinite(world).all() and np.isfinite(plan.positions).all()):
+            raise ValueError("plan poses must be finite")
         z = np.asarray(plan.positions, float)[:, 2]
-        ego = np.asarray(to_ego(world, origin))  # the plan in the ego frame at now
         n = int(np.floor(rel[-1] / self.dt + 1e-6))
-        out_ego = ego[keep]
-        if n >= 3:
-            grid = self.dt * np.arange(1, n + 1)
-            x0 = np.array(interpolate_poses(rel, ego, grid)[0])
-            x0[:, 2] = wrap(x0[:, 2])
-            res = refine(
-                x0[None], hist[None], mask[None], weights=self.weights, boundary=self.boundary,
-                dt=self.dt, solver=self.solver, dtype=self.dtype, turn=self.turn, guard=self.guard,
+        fixed = dict(k=self.k, dt=self.dt, n=n, boundary=self.boundary, config=self._config)
+        with self._precision():
+            f = np.dtype(self.dtype)
+            origin, out_world = _step(
+                times.astype(f), poses.astype(f), rel.astype(f), world.astype(f),
+                self._weights, self._limits, **fixed, turn=self.turn, guard=self.guard,
             )  # fmt: skip
-            delta = np.array(res.poses[0]) - x0
-            delta[:, 2] = wrap(delta[:, 2])
-            knots = np.concatenate([[0.0], grid])
-            delta = np.concatenate([np.zeros((1, 3)), delta])
-            shift = np.stack([np.interp(rel[keep], knots, delta[:, c]) for c in range(3)], -1)
-            out_ego = out_ego + shift
-        out_world = np.asarray(from_ego(out_ego, origin))
+            origin, out_world = np.asarray(origin, float), np.asarray(out_world, float)[keep]
         z_now = np.interp(0.0, rel, z) if len(z) > 1 else z[0]
         return Trajectory(
             timestamps_us=np.concatenate([[now_us], ts[keep]]).astype(np.int64),
@@ -184,3 +194,37 @@ class AlpasimAdapter:
             ),
             quaternions=quaternion_from_yaw(np.concatenate([[origin[2]], out_world[:, 2]])),
         )
+
+
+@functools.partial(jax.jit, static_argnames=("k", "dt", "n", "boundary", "config", "turn", "guard"))
+def _step(times, poses, rel, world, weights, limits, *, k, dt, n, boundary, config, turn, guard):
+    """One AlpaSim refinement (module Notation), all in one compiled program.
+
+    Args:
+        times, poses: (T,) seconds relative to now and (T, 3) world poses: the egomotion.
+        rel, world: (M,) seconds relative to now and (M, 3) world poses: the driver's plan.
+        weights, limits: ECO weights and the guard's limits (scalars).
+        k, dt, n: history poses, ECO period, ECO waypoints (static; n < 3 leaves the plan).
+
+    Returns:
+        origin (3,), the ego pose at now; (M, 3) the plan's poses, refined, world frame.
+    """
+    origin = interpolate_poses(times, poses, jnp.zeros(1, times.dtype))[0][0]
+    ego = to_ego(world, origin)  # the plan in the ego frame at now
+    if n < 3:
+        return origin, from_ego(ego, origin)
+    hist, mask = _history(times, poses, jnp.zeros((), times.dtype), k, dt)
+    grid = dt * jnp.arange(1, n + 1, dtype=times.dtype)
+    x0 = interpolate_poses(rel, ego, grid)[0]
+    x0 = x0.at[:, 2].set(wrap(x0[:, 2]))
+    dt_ = jnp.asarray(dt, times.dtype)
+    res = _solve_batch(
+        x0[None], hist[None], mask[None], weights, dt_, limits, boundary, config, turn, guard
+    )
+    delta = res.poses[0] - x0
+    delta = delta.at[:, 2].set(wrap(delta[:, 2]))
+    knots = jnp.concatenate([jnp.zeros(1, grid.dtype), grid])
+    delta = jnp.concatenate([jnp.zeros((1, 3), delta.dtype), delta])
+    shift = jnp.stack([jnp.interp(rel, knots, delta[:, c]) for c in range(3)], -1)
+    shift = jnp.where((rel > 0)[:, None], shift, 0.0)
+    return origin, from_ego(ego + shift, origin)

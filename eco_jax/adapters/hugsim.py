@@ -18,7 +18,8 @@ from ..boundary import Boundary
 from ..cost import Weights, check_turn
 from ..data.logs import history_from_log
 from ..frames import from_hugsim, to_hugsim
-from ..refine import check_guard, refine
+from ..refine import check_guard
+from ..refiner import Refiner
 from ._pad import pad_log
 
 HUGSIM_DT = 0.5  # s: HUGSIM's plan period
@@ -67,6 +68,7 @@ class HugsimAdapter:
         self.k, self.dt = int(k), float(dt)
         self.weights, self.boundary, self.solver, self.dtype = weights, boundary, solver, dtype
         self.turn, self.guard = check_turn(turn), check_guard(guard)
+        self._refiners: dict[int, Refiner] = {}  # one compiled refine per plan length N
         self.reset()
 
     def reset(self) -> None:
@@ -136,10 +138,16 @@ class HugsimAdapter:
         Returns:
             (N, 2) refined plan, x right / y forward, endpoint unchanged (end pinned).
         """
+        plan = np.asarray(plan, float)
+        if plan.ndim != 2 or plan.shape[1] != 2 or plan.shape[0] < 3:
+            raise ValueError(f"plan must have shape (N, 2) with N >= 3, got {plan.shape}")
         hist, mask = self.history()
-        ego = np.asarray(from_hugsim(np.asarray(plan, float)))
-        res = refine(
-            ego[None], hist[None], mask[None], weights=self.weights, boundary=self.boundary,
-            dt=self.dt, solver=self.solver, dtype=self.dtype, turn=self.turn, guard=self.guard,
-        )  # fmt: skip
-        return np.asarray(to_hugsim(res.plan[0]))
+        n = plan.shape[0]
+        if n not in self._refiners:
+            self._refiners[n] = Refiner(
+                n, self.k, batch=(1,), d=2, weights=self.weights, boundary=self.boundary,
+                dt=self.dt, solver=self.solver, dtype=self.dtype, turn=self.turn, guard=self.guard,
+            )  # fmt: skip
+        ego = from_hugsim(plan)  # numpy: no device round trip
+        out = self._refiners[n](ego[None], hist[None], mask[None]).plan[0]
+        return to_hugsim(out)
