@@ -9,6 +9,8 @@ import time
 
 import numpy as np
 
+from .policies import cli as policies_cli
+
 
 def _setup_jax(dtype: str) -> None:
     """x64 as asked, and jax's persistent compilation cache for the CLI: a second run of a
@@ -406,6 +408,7 @@ def _study_options(p) -> None:
     p.add_argument("--solver", choices=("lm", "lbfgs"), default="lm")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     _variant_options(p)
+    policies_cli.add_plans_option(p)
 
 
 def _study_setup(args):
@@ -432,12 +435,14 @@ def _study_setup(args):
     return studies, config, studies.study_inputs(logs, config)
 
 
-def _print_study(studies, result, inputs, seconds: float) -> None:
+def _print_study(studies, result, inputs, seconds: float, plans: str = "emulated") -> None:
     w, s = len(inputs.future), result.config["samples"]
-    print(
-        f"eco-jax {result.name}: {w} real-log windows x {s} emulated samples "
-        f"(profile {result.config['profile']}, emulation), {seconds:.1f} s"
+    source = (
+        f"emulated samples (profile {result.config['profile']}, emulation)"
+        if plans == "emulated"
+        else f"samples of the learned policy {plans}"
     )
+    print(f"eco-jax {result.name}: {w} real-log windows x {s} {source}, {seconds:.1f} s")
     print(studies.format_table(result))
 
 
@@ -449,8 +454,9 @@ def cmd_sweep(args) -> int:
         p = studies.PAPER_WEIGHTS
         grid = studies.product_grid(args.ws or [p.w_s], args.wc or [p.w_c], args.wd or [p.w_d])
     t0 = time.perf_counter()
-    result = studies.weight_sweep(inputs, config, grid)
-    _print_study(studies, result, inputs, time.perf_counter() - t0)
+    plans = policies_cli.study_plans(args, "sweep", inputs, config)
+    result = studies.weight_sweep(inputs, config, grid, plans=plans)
+    _print_study(studies, result, inputs, time.perf_counter() - t0, args.plans)
     return 0
 
 
@@ -519,8 +525,8 @@ def cmd_study(args) -> int:
         "law": studies.deficit_law,
     }[args.study]
     t0 = time.perf_counter()
-    result = fn(inputs, config)
-    _print_study(studies, result, inputs, time.perf_counter() - t0)
+    result = fn(inputs, config, plans=policies_cli.study_plans(args, args.study, inputs, config))
+    _print_study(studies, result, inputs, time.perf_counter() - t0, args.plans)
     return 0
 
 
@@ -630,6 +636,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_study(sub)
     _add_closed_loop(sub)
     _add_tune(sub)
+    policies_cli.add_parser(sub)
     _add_figures(sub)
     _add_serve(sub)
     return parser

@@ -89,6 +89,9 @@ class LoopConfig:
     tracker: ilqr.IlqrConfig = ilqr.IlqrConfig()
     turn: str = "paper"  # refine's turn-penalty variant ("paper", "scaled", "none")
     guard: str | None = None  # refine's do-no-harm guard (None or "deficit")
+    # plan source hook: plan_fn(key, pose, t_now, buf_t, poses, scene) -> (N, 3) ego-frame plan
+    # (``policies.loop.closed_loop_policy``); None: the emulator (or the route, ``perfect``)
+    policy: object = None
 
 
 class Scene(NamedTuple):
@@ -277,7 +280,9 @@ def run_episode(
         route = _route_at(scene, tau + PLAN_DT * jnp.arange(1, config.n + 1, dtype=dtype))
         future = to_ego(route, pose)
         turning = is_turning(to_ego(route, _route_at(scene, tau)[0]))
-        if config.perfect:
+        if config.policy is not None:
+            plan = config.policy(jax.random.fold_in(key, j), pose, t_now, buf_t, poses, scene)
+        elif config.perfect:
             plan = future
         else:
             plan = emulate.emulate_plans(

@@ -175,6 +175,21 @@ def _emulate(inputs: StudyInputs, config: StudyConfig, profile: emulate.Emulator
     )
 
 
+def _plans(inputs: StudyInputs, config: StudyConfig, plans):
+    """The studied plans (W, S, N, 3): emulated (`plans` None, the default) or given.
+
+    `plans` is an array of learned plans (``policies.plans_for(inputs, name, ...)``), checked
+    against the windows and cast to ``config.dtype``.
+    """
+    if plans is None:
+        return _emulate(inputs, config, emulate.PROFILES[config.profile])
+    plans = jnp.asarray(plans, config.dtype)
+    w, n = np.shape(inputs.future)[:2]
+    if plans.ndim != 4 or plans.shape[0] != w or plans.shape[2:] != (n, 3):
+        raise ValueError(f"plans must be (W={w}, S, N={n}, 3), got {plans.shape}")
+    return plans
+
+
 def _broadcast(inputs: StudyInputs, shape: tuple, dtype):
     """History and mask broadcast to `shape` + (K, ...); `shape` ends with (W, S)."""
     k = inputs.history.shape[1]
@@ -219,7 +234,11 @@ def product_grid(w_s, w_c, w_d) -> Weights:
 
 
 def weight_sweep(
-    inputs: StudyInputs, config: StudyConfig = StudyConfig(), grid: Weights | None = None
+    inputs: StudyInputs,
+    config: StudyConfig = StudyConfig(),
+    grid: Weights | None = None,
+    *,
+    plans=None,
 ) -> StudyResult:
     """ECO over a weights grid x windows x samples, in one ``refine`` call.
 
@@ -227,6 +246,8 @@ def weight_sweep(
         inputs: windows (``study_inputs``).
         config: settings.
         grid: (G,) leaves; None for ``default_grid()``.
+        plans: None (default: ``emulate`` samples of ``config.profile``) or (W, S, N, 3)
+            plans to study instead, e.g. a learned policy's (``policies.plans_for``).
 
     Returns:
         StudyResult with one row per cell: weights, deficit after, COM after, dADE, dFDE, mean
@@ -236,7 +257,7 @@ def weight_sweep(
     grid = default_grid() if grid is None else Weights(*(np.asarray(v, float) for v in grid))
     g = len(grid.w_s)
     with _precision(config.dtype):
-        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        plans = _plans(inputs, config, plans)
         shape = (g,) + plans.shape[:2]
         x0 = jnp.broadcast_to(plans, shape + plans.shape[2:])
         h, m = _broadcast(inputs, shape, plans.dtype)
@@ -277,19 +298,27 @@ def _grid(w: Weights) -> dict:
 
 
 def multi_sample(
-    inputs: StudyInputs, config: StudyConfig = StudyConfig(), weights: Weights = PAPER_WEIGHTS
+    inputs: StudyInputs,
+    config: StudyConfig = StudyConfig(),
+    weights: Weights = PAPER_WEIGHTS,
+    *,
+    plans=None,
 ) -> StudyResult:
     """Per-index violation rates: one sample, the per-index mean of S samples, one after ECO.
 
     "One sample" is averaged over the S samples (the expected single-sample rate); ECO refines
     every sample in one ``refine`` call.
 
+    Args:
+        plans: None (default: ``emulate`` samples of ``config.profile``) or (W, S, N, 3)
+            plans to study instead, e.g. a learned policy's (``policies.plans_for``).
+
     Returns:
         StudyResult with one row per horizon index (and a row "all"); arrays ``single``,
         ``mean``, ``eco`` of shape (N,).
     """
     with _precision(config.dtype):
-        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        plans = _plans(inputs, config, plans)
         h, m = _broadcast(inputs, plans.shape[:2], plans.dtype)
         res = refine(
             plans, h, m, weights=weights, dt=config.dt, solver=config.solver, **_variant(config)
@@ -352,9 +381,17 @@ def _solve_variants(plans, history, mask, weights, dt, config, turn="paper"):
 
 
 def boundary_ablation(
-    inputs: StudyInputs, config: StudyConfig = StudyConfig(), weights: Weights = PAPER_WEIGHTS
+    inputs: StudyInputs,
+    config: StudyConfig = StudyConfig(),
+    weights: Weights = PAPER_WEIGHTS,
+    *,
+    plans=None,
 ) -> StudyResult:
     """The four (start, end) variants in one compiled call; metrics use the real history.
+
+    Args:
+        plans: None (default: ``emulate`` samples of ``config.profile``) or (W, S, N, 3)
+            plans to study instead, e.g. a learned policy's (``policies.plans_for``).
 
     Returns:
         StudyResult, one row per variant (deficit, COM, dADE, dFDE, median iterations, offline
@@ -362,7 +399,7 @@ def boundary_ablation(
     """
     variants = [(s, e) for s in STARTS for e in ENDS]
     with _precision(config.dtype):
-        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        plans = _plans(inputs, config, plans)
         w, s = plans.shape[:2]
         h, m = _broadcast(inputs, (w, s), plans.dtype)
         flat = plans.reshape((w * s,) + plans.shape[2:])
@@ -451,19 +488,27 @@ def _tracker_cost(plans: jax.Array, speed: jax.Array, dt: float) -> jax.Array:
 
 
 def operator_ladder(
-    inputs: StudyInputs, config: StudyConfig = StudyConfig(), weights: Weights = PAPER_WEIGHTS
+    inputs: StudyInputs,
+    config: StudyConfig = StudyConfig(),
+    weights: Weights = PAPER_WEIGHTS,
+    *,
+    plans=None,
 ) -> StudyResult:
     """Every baseline operator and ECO on the same plans, same boundary conditions.
 
     The baselines run in one compiled call (``_apply_operators``), ECO in one ``refine`` call.
     Temporal ensembling needs consecutive windows: use ``stride == dt``.
 
+    Args:
+        plans: None (default: ``emulate`` samples of ``config.profile``) or (W, S, N, 3)
+            plans to study instead, e.g. a learned policy's (``policies.plans_for``).
+
     Returns:
         StudyResult, one row per operator (deficit, COM, dADE, dFDE, and the tracker cost: HUGSIM's
         iLQR objective of following the plan from the logged speed, steering 0); arrays (O, W, S).
     """
     with _precision(config.dtype):
-        plans = _emulate(inputs, config, emulate.PROFILES[config.profile])
+        plans = _plans(inputs, config, plans)
         w, s = plans.shape[:2]
         h, m = _broadcast(inputs, (w, s), plans.dtype)
         dtype = plans.dtype
@@ -499,22 +544,35 @@ def deficit_law(
     config: StudyConfig = StudyConfig(),
     profiles: tuple = LAW_PROFILES,
     weights: Weights = PAPER_WEIGHTS,
+    *,
+    plans: dict | None = None,
 ) -> StudyResult:
     """Base deficit vs ECO's improvement across emulated profiles; Spearman rho and p.
 
     All profiles are emulated in one vmapped call (profiles are pytrees) and refined in one
     ``refine`` call over (P, W, S).
 
+    Args:
+        plans: None (default: the emulated `profiles`) or {arm name: (W, S, N, 3) plans}, e.g.
+            learned policies' arms (``policies.plans_for``); `profiles` is then ignored and the
+            rows are the arms, in the dict's order.
+
     Returns:
         StudyResult, one row per profile (base deficit, after, improvement = base - after,
         COM before / after); arrays (P, W, S); notes give Spearman rho and p
         (``studies.correlation.spearman``).
     """
+    arms = None if plans is None else dict(plans)
+    if arms is not None:
+        profiles = tuple(arms)
     with _precision(config.dtype):
-        stacked = jax.tree.map(
-            lambda *v: jnp.asarray(v, config.dtype), *(emulate.PROFILES[p] for p in profiles)
-        )
-        plans = jax.vmap(lambda prof: _emulate(inputs, config, prof))(stacked)
+        if arms is None:
+            stacked = jax.tree.map(
+                lambda *v: jnp.asarray(v, config.dtype), *(emulate.PROFILES[p] for p in profiles)
+            )
+            plans = jax.vmap(lambda prof: _emulate(inputs, config, prof))(stacked)
+        else:
+            plans = jnp.stack([_plans(inputs, config, arms[a]) for a in profiles])
         h, m = _broadcast(inputs, plans.shape[:3], plans.dtype)
         res = refine(
             plans, h, m, weights=weights, dt=config.dt, solver=config.solver, **_variant(config)
@@ -531,7 +589,8 @@ def deficit_law(
         for i, name in enumerate(profiles)
     ]
     columns = ("profile", "base_deficit", "eco_deficit", "improvement", "com_base", "com_eco")
-    note = f"Spearman rho = {rho:.3f}, p = {p:.3g} over {len(profiles)} emulated profiles"
+    kind = "emulated profiles" if arms is None else "given arms"
+    note = f"Spearman rho = {rho:.3f}, p = {p:.3g} over {len(profiles)} {kind}"
     return StudyResult(
         "law", columns, rows, arrays, dataclasses.asdict(config), _grid(weights), (note,)
     )
