@@ -281,7 +281,20 @@ def cmd_closed_loop(args) -> int:
     variants = _pick(args.variants, closed_loop.LOOP_VARIANTS, "variant")
     if profiles is None or variants is None:
         return 2
-    config = closed_loop.LoopConfig(max_steps=args.steps, turn=args.turn, guard=args.guard)
+    policy = None
+    if args.plans != "emulated":  # a learned policy drives: one plan per step, no noise profile
+        from .policies import checkpoint, loop, plans
+
+        try:
+            base, steps = plans.parse_name(args.plans)
+            policy = loop.closed_loop_policy(checkpoint.load_policy(base), steps=steps)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"eco-jax closed-loop: --plans: {e}", file=sys.stderr)
+            return 2
+        profiles = {args.plans: 1.0}
+    config = closed_loop.LoopConfig(
+        max_steps=args.steps, turn=args.turn, guard=args.guard, policy=policy
+    )
     moving = closed_loop.moving_logs(logs)
     print(
         f"eco-jax closed-loop: {len(moving)} of {len(logs)} logs (routes >= "
@@ -341,6 +354,13 @@ def _add_closed_loop(sub) -> None:
     )
     p.add_argument("--burden", action="store_true", help="also run the controller-burden replay")
     p.add_argument("--samples", type=int, default=4, help="emulated plans per window (burden)")
+    p.add_argument(
+        "--plans",
+        default="emulated",
+        help="who drives: emulated (the emulator's noise profiles) or a learned policy "
+        "(mlp, mlp_small, flow, flow_small, flow@STEPS, or a checkpoint .npz); --profiles "
+        "is then ignored",
+    )
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     _variant_options(p)
     p.set_defaults(func=cmd_closed_loop)

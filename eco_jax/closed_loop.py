@@ -460,7 +460,8 @@ def _segment_means(segments: np.ndarray) -> dict:
 
 def format_table(rows: list[dict]) -> str:
     """Plain-text table of ``run_closed_loop_table`` rows (mean +/- std over seeds)."""
-    head = f"{'profile':<9}{'variant':<13}{'HD-score':>16}{'RC':>16}{'NC':>16}{'TTC':>16}"
+    wp = max([9] + [len(str(r["profile"])) + 2 for r in rows])  # a policy name can be long
+    head = f"{'profile':<{wp}}{'variant':<13}{'HD-score':>16}{'RC':>16}{'NC':>16}{'TTC':>16}"
     head += f"{'COM':>16}{'turn step':>11}{'turn COM':>10}{'n':>6}{'str. step':>11}"
     head += f"{'str. COM':>10}{'n':>6}{'coll':>6}{'off':>5}{'wall s':>8}"
     lines = [head, "-" * len(head)]
@@ -473,7 +474,7 @@ def format_table(rows: list[dict]) -> str:
             for seg in SEGMENTS
         )
         lines.append(
-            f"{r['profile']:<9}{r['variant']:<13}{cells}{segs}"
+            f"{r['profile']:<{wp}}{r['variant']:<13}{cells}{segs}"
             f"{r['collisions']:>6}{r['off_route']:>5}{r['wall_s']:>8.1f}"
         )
     lines.append(

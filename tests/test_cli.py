@@ -45,3 +45,17 @@ def test_every_refining_command_takes_turn_and_guard():
         with pytest.raises(SystemExit):
             parser.parse_args([name, *rest, "--turn", "sin"])
     assert cli.TURNS == __import__("eco_jax").cost.TURNS
+
+
+def test_closed_loop_with_a_learned_policy(capsys):
+    """`closed-loop --plans NAME`: the shipped policy drives (its row is named after it); both
+    rows play the same scenes; an unknown policy is one line on stderr and exit 2."""
+    argv = ["closed-loop", "--plans", "mlp_small", "--seeds", "1", "--steps", "3"]
+    assert cli.main([*argv, "--variants", "raw,paper", "--profiles", "high"]) == 0
+    out = capsys.readouterr().out
+    rows = [ln.split() for ln in out.splitlines() if ln.startswith("mlp_small ")]
+    assert [r[1] for r in rows] == ["raw", "paper"], out
+    assert "profiles ['mlp_small']" in out  # --profiles is ignored when a policy drives
+    assert cli.main(["closed-loop", "--plans", "nope", "--steps", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--plans" in err[0] and "mlp" in err[0], err
