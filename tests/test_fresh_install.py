@@ -58,6 +58,10 @@ RECIPES = {
         "raw,paper --burden --samples 1"
     ],
     "tune": ["eco-jax tune --logs {two} --steps 1 --grid 1"],
+    "train-policy": [  # one training scene (the bundled sample's are held out)
+        "eco-jax train-policy --logs {logdir} --pattern nuscenes_scene-0553.npz --preset "
+        "mlp_small --steps 2 --out p.npz"
+    ],
     "figures": ["eco-jax figures figures --quick"],
     "serve": ["eco-jax serve alpasim --upstream localhost:6790 --port 6789"],
 }
@@ -192,7 +196,7 @@ def fresh(tmp_path_factory):
         (work / sub).mkdir()
         for n in names:
             shutil.copy2(SAMPLE / n, work / sub / n)
-    fill = {"log": str(logs / LOG), "one": "one", "two": "two"}
+    fill = {"log": str(logs / LOG), "one": "one", "two": "two", "logdir": str(logs)}
     return python.parent, work, env, fill
 
 
