@@ -152,7 +152,9 @@ class AlpasimAdapter:
 
         One compiled call does everything after the input checks (``_step``: the pose at now,
         the history, the frame change, the resampling, ECO, the way back), so a call costs one
-        dispatch; it compiles once per (egomotion buffer, plan length, ECO horizon) shape.
+        dispatch. The egomotion buffer and the plan are padded to power-of-two lengths
+        (``_pad``: no value changes), so it compiles once per (buffer size, padded plan
+        length, ECO horizon): a handful over an episode, all of them in ``serve.warm_up``.
 
         Args:
             plan: the driver's poses, world frame, increasing microsecond timestamps.
@@ -176,13 +178,16 @@ class AlpasimAdapter:
         z = np.asarray(plan.positions, float)[:, 2]
         n = int(np.floor(rel[-1] / self.dt + 1e-6))
         fixed = dict(k=self.k, dt=self.dt, n=n, boundary=self.boundary, config=self._config)
+        m = len(ts)
+        rel_p, world_p = pad_log(rel, world)  # M padded too: one compile per horizon, any M
         with self._precision():
             f = np.dtype(self.dtype)
             origin, out_world = _step(
-                times.astype(f), poses.astype(f), rel.astype(f), world.astype(f),
+                times.astype(f), poses.astype(f), rel_p.astype(f), world_p.astype(f),
                 self._weights, self._limits, **fixed, turn=self.turn, guard=self.guard,
             )  # fmt: skip
-            origin, out_world = np.asarray(origin, float), np.asarray(out_world, float)[keep]
+            origin = np.asarray(origin, float)
+            out_world = np.asarray(out_world, float)[:m][keep]
         z_now = np.interp(0.0, rel, z) if len(z) > 1 else z[0]
         return Trajectory(
             timestamps_us=np.concatenate([[now_us], ts[keep]]).astype(np.int64),
