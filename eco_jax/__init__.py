@@ -33,6 +33,7 @@ from .refine import NONFINITE as NONFINITE
 from .refine import WORSE as WORSE
 from .refine import RefineResult as RefineResult
 from .refine import refine as refine
+from .refiner import Refiner as Refiner
 from .solvers import GaussNewtonConfig as GaussNewtonConfig
 from .solvers import LbfgsConfig as LbfgsConfig
 from .trajectory import DEFAULT_DT as DEFAULT_DT
@@ -40,6 +41,7 @@ from .trajectory import headings_from_positions as headings_from_positions
 from .trajectory import wrap as wrap
 
 __all__ = [
+    "Refiner",
     "io",
     "LIMITS",
     "Limits",
