@@ -127,3 +127,28 @@ def solve(
     x[:-1] = res.x.reshape(n - 1, 3)
     z[na : na + n - 1] = x[:-1]
     return x, float(objective_and_grad(z, valid, ref, na, weights, turn, dt)[0]), int(res.nit)
+
+
+def solve_all(plans, history, history_mask, turn="paper"):
+    """Solve every plan one at a time: (J (B,), iterations (B,), seconds per plan (B,))."""
+    import time
+
+    out, times = [], []
+    for i in range(len(plans)):
+        t0 = time.perf_counter()
+        out.append(solve(plans[i], history[i], history_mask[i], turn=turn))
+        times.append(time.perf_counter() - t0)
+    return (
+        np.array([o[1] for o in out]),
+        np.array([o[2] for o in out]),
+        np.array(times),
+    )
+
+
+if __name__ == "__main__":  # a process of its own: no JAX thread pool next to the scipy loop
+    import sys
+
+    src, dst, turn = sys.argv[1], sys.argv[2], sys.argv[3]
+    with np.load(src) as d:
+        j, it, t = solve_all(d["plans"], d["hist"], d["mask"], turn)
+    np.savez(dst, j=j, it=it, t=t)

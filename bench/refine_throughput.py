@@ -24,7 +24,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # scipy's fair single-thread
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import platform  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -32,6 +34,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _roofline  # noqa: E402
 import _scipy_reference  # noqa: E402
 
 import eco_jax as eco  # noqa: E402
@@ -74,8 +77,9 @@ def time_refine(plans, hist, mask, solver, dtype, repeats, turn="paper"):
     return res, max(first - warm, 0.0), warm
 
 
-def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver):
-    """Time one (turn, B, N, dtype) cell and print its table row."""
+def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver, label=None):
+    """Time one (turn, B, N, dtype) cell and print its table row (first column `label`)."""
+    label = turn if label is None else label
     j_ref, t_ref, scipy_ms = ref
     rtol = 1e-6 if dtype == "float64" else 1e-4
     if b == 1:  # warm latency: one plan per call, the closed-loop use
@@ -92,13 +96,13 @@ def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver):
         res = eco.refine(plans[:k], hist[:k], mask[:k], solver=solver, dtype=dtype, turn=turn)
         agree = np.mean(res.objective <= j_ref + rtol * np.abs(j_ref))
         print(
-            f"| {turn} | 1 (latency) | {n} | {dtype} | {comp:.1f} | {warm * 1e6:.0f} "
+            f"| {label} | 1 (latency) | {n} | {dtype} | {comp:.1f} | {warm * 1e6:.0f} "
             f"| {1 / warm:.0f} | {np.median(res.iterations):.0f}/"
             f"{res.iterations.max()} | {ref_one * 1e3:.2f} | {ref_one / warm:.1f} "
             f"| {agree * 100:.1f}% |",
             flush=True,
         )
-        return
+        return warm, res.iterations
     repeats = 3 if b <= 4096 else 1
     res, comp, warm = time_refine(plans[:b], hist[:b], mask[:b], solver, dtype, repeats, turn)
     per = warm / b
@@ -106,22 +110,35 @@ def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver):
     obj = res.objective[:kk]
     agree = np.mean(obj <= j_ref[:kk] + rtol * np.abs(j_ref[:kk]))
     print(
-        f"| {turn} | {b} | {n} | {dtype} | {comp:.1f} | {per * 1e6:.1f} "
+        f"| {label} | {b} | {n} | {dtype} | {comp:.1f} | {per * 1e6:.1f} "
         f"| {1 / per:.0f} | {np.median(res.iterations):.0f}/{res.iterations.max()} "
         f"| {scipy_ms:.2f} | {scipy_ms * 1e-3 / per:.0f} | {agree * 100:.1f}% |",
         flush=True,
     )
+    return per, res.iterations
 
 
-def scipy_reference(plans, hist, mask, turn="paper"):
-    out, times = [], []
-    for i in range(len(plans)):
-        t0 = time.perf_counter()
-        out.append(_scipy_reference.solve(plans[i], hist[i], mask[i], turn=turn))
-        times.append(time.perf_counter() - t0)
-    j = np.array([o[1] for o in out])
-    it = np.array([o[2] for o in out])
-    return j, it, np.array(times)
+def scipy_reference(plans, hist, mask, turn="paper", own_process=True):
+    """scipy L-BFGS-B plan by plan: (J, iterations, seconds per plan).
+
+    With `own_process` the loop runs in a fresh Python process that never imports JAX (a JAX
+    process's idle thread pool can slow a scipy loop that runs after it); otherwise here.
+    """
+    if not own_process:
+        return _scipy_reference.solve_all(plans, hist, mask, turn)
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        np.savez(src, plans=plans, hist=hist, mask=mask)
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+        script = Path(__file__).with_name("_scipy_reference.py")
+        subprocess.run([sys.executable, str(script), src, dst, turn], check=True, env=env)
+        with np.load(dst) as d:
+            return d["j"], d["it"], d["t"]
+
+
+def moving(plans, hist, mask, dt=0.5, speed=1.0):
+    """(B,) True for a moving plan: the policy's mean speed over the plan > `speed` m/s."""
+    return np.linalg.norm(plans[:, -1, :2], axis=-1) / (plans.shape[1] * dt) > speed
 
 
 def machine() -> str:
@@ -153,6 +170,12 @@ def main(argv=None) -> int:
     p.add_argument("--dtypes", nargs="*", default=["float64", "float32"])
     p.add_argument("--scipy-plans", type=int, default=100)
     p.add_argument("--turns", nargs="*", default=["paper", "scaled"], help="turn variants")
+    p.add_argument(
+        "--no-split",
+        dest="split",
+        action="store_false",
+        help="skip the moving / parked rows",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.sizes, args.ns, args.dtypes, args.scipy_plans = [1, 256], [6], ["float64"], 20
@@ -169,6 +192,7 @@ def main(argv=None) -> int:
     )
     print(head)
     print("|" + "---|" * 11)
+    peaks = {d: _roofline.peak_gflops(d) for d in args.dtypes}
     for n in args.ns:
         plans, hist, mask = load_plans(n, max(args.sizes))
         k = min(args.scipy_plans, len(plans))
@@ -183,12 +207,49 @@ def main(argv=None) -> int:
                 f"| {scipy_ms:.2f} | 1 | - |",
                 flush=True,
             )
+        t_here = scipy_reference(plans[:k], hist[:k], mask[:k], args.turns[0], own_process=False)
+        print(
+            f"# scipy timed in its own process (the rows): {refs[args.turns[0]][2]:.2f} ms/plan; "
+            f"the same plans in this JAX process: {np.mean(t_here[2]) * 1e3:.2f} ms/plan",
+            flush=True,
+        )
+        flops_iter = {
+            d: _roofline.flops_per_iteration(plans[0], hist[0], mask[0], d) for d in args.dtypes
+        }
+        rb = max([b for b in args.sizes if b <= 4096] or [max(args.sizes)])
         # the variants of one (dtype, B) run back to back: on a shared machine only ratios
         # measured close together mean anything
         for dtype in args.dtypes:
             for b in args.sizes:
                 for turn in args.turns:
-                    _row(turn, b, n, dtype, plans, hist, mask, k, refs[turn], args.solver)
+                    per, iters = _row(
+                        turn, b, n, dtype, plans, hist, mask, k, refs[turn], args.solver
+                    )
+                    if b == rb and turn == args.turns[0]:
+                        print(
+                            _roofline.roofline_line(
+                                per * 1e6, iters, n, peaks[dtype], flops_iter[dtype]
+                            )
+                            + f" [{dtype}, B = {b}, N = {n}]",
+                            flush=True,
+                        )
+        if args.split and rb > 1:
+            _moving_rows(n, rb, k, args)
+    return 0
+
+
+def _moving_rows(n, b, k, args):
+    """The paper-objective ratio at B = `b`, float64, for moving and for nearly parked plans."""
+    plans, hist, mask = load_plans(n, 4 * b, seed=1)
+    is_moving = moving(plans, hist, mask)
+    for label, keep in (("moving", is_moving), ("parked", ~is_moving)):
+        p, h, m = plans[keep][:b], hist[keep][:b], mask[keep][:b]
+        kk = min(k, len(p))
+        j_ref, _, t_ref = scipy_reference(p[:kk], h[:kk], m[:kk], "paper")
+        ref = j_ref, t_ref, float(np.mean(t_ref)) * 1e3
+        print(f"# {label} plans (mean plan speed {'>' if label == 'moving' else '<='} 1 m/s):")
+        _row("paper", len(p), n, "float64", p, h, m, kk, ref, args.solver, f"paper, {label}")
+
     return 0
 
 

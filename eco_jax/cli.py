@@ -501,6 +501,16 @@ def cmd_envelope(args) -> int:
     from . import studies
     from .data import io
 
+    if args.figure:  # before the study: a missing extra should not cost the run
+        try:
+            from .plotting import envelope_figure
+        except ImportError as e:
+            print(
+                "eco-jax study envelope --figure needs matplotlib: "
+                f"pip install 'eco-jax[notebooks]' ({e})",
+                file=sys.stderr,
+            )
+            return 2
     config = studies.EnvelopeConfig.quick() if args.quick else studies.EnvelopeConfig()
     changes = dict(seed=args.seed, limits=args.limits, solver=args.solver, dtype=args.dtype)
     if args.max_windows is not None:
@@ -519,15 +529,6 @@ def cmd_envelope(args) -> int:
     )
     print(studies.format_table(result))
     if args.figure:
-        try:
-            from .plotting import envelope_figure
-        except ImportError as e:
-            print(
-                "eco-jax study envelope --figure needs matplotlib: "
-                f"pip install 'eco-jax[notebooks]' ({e})",
-                file=sys.stderr,
-            )
-            return 2
         envelope_figure(result).savefig(args.figure, dpi=100)
         print(f"  figure               {args.figure}")
     return 0

@@ -28,11 +28,13 @@ sets it).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from matplotlib.figure import Figure
-
-from . import closed_loop, plotting, studies
+from . import closed_loop, plotting, studies  # plotting: ImportError naming the extra
 from .data import io
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 DPI = 100  # dots per inch of the written PNGs (small files for docs/)
 PAPER_WEIGHTS = studies.PAPER_WEIGHTS

@@ -5,6 +5,13 @@
 Needs matplotlib (the ``notebooks`` extra).
 """
 
+try:
+    import matplotlib as _matplotlib  # noqa: F401
+except ImportError as e:  # one clear line instead of a bare ModuleNotFoundError
+    raise ImportError(
+        f"eco_jax.plotting needs matplotlib: pip install 'eco-jax[notebooks]' ({e})"
+    ) from e
+
 from .envelope import envelope_figure as envelope_figure
 from .envelope import plot_envelope_panel as plot_envelope_panel
 from .layouts import birdseye_figure as birdseye_figure
