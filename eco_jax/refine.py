@@ -102,6 +102,13 @@ def _solve_queue(ref, hist, mask, w, dt, *, boundary, config, turn):
     return jax.vmap(functools.partial(_finish, turn=turn))(ref, problems, w, res)
 
 
+def _solve_lbfgs(ref, hist, mask, w, dt, *, boundary, config, turn):
+    """jaxopt L-BFGS over the batch (``lbfgs.solve_batch``: lax.map over vmapped chunks)."""
+    problems = jax.vmap(lambda r, h, m: make_problem(r, h, m, boundary, dt=dt))(ref, hist, mask)
+    res = lbfgs.solve_batch(ref, problems, w, config, turn=turn)
+    return jax.vmap(functools.partial(_finish, turn=turn))(ref, problems, w, res)
+
+
 def check_guard(guard: str | None) -> str | None:
     """Validate a ``refine`` guard (None or "deficit"); raise ValueError naming the choices."""
     if guard not in GUARDS:
@@ -230,8 +237,9 @@ def refine(
             and the guard read it).
         solver: "lm" (default: Levenberg-Marquardt, ``solvers.gauss_newton``, the fastest backend
             at the same objective, see bench/RESULTS.md) or "lbfgs" (jaxopt L-BFGS, the paper's
-            solver family), or a ``GaussNewtonConfig`` / ``LbfgsConfig`` for non-default
-            settings. Both differentiate the refined plan implicitly (reverse mode).
+            solver family, after an LM warm start; ``solvers.lbfgs``), or a
+            ``GaussNewtonConfig`` / ``LbfgsConfig`` for non-default settings. Both differentiate
+            the refined plan implicitly (reverse mode).
         dtype: "float64" (default; enables x64 for this call if the caller has not) or "float32",
             or None to keep the input's floating dtype.
         turn: the turn-penalty variant (``cost``): "paper" (default, the published C), "scaled"
@@ -349,6 +357,8 @@ def _solve_batch(
     lanes = lanes and turn in LANE_TURNS
     if lanes and b >= QUEUE_MIN_BATCH:
         out = _solve_queue(ref, hist, mask, w, dt, boundary=boundary, config=config, turn=turn)
+    elif isinstance(config, lbfgs.LbfgsConfig):
+        out = _solve_lbfgs(ref, hist, mask, w, dt, boundary=boundary, config=config, turn=turn)
     else:
         chunk = 8 if lm else 1
         out = jax.lax.map(one, (ref, hist, mask, w), batch_size=chunk)
