@@ -30,7 +30,14 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from . import closed_loop, plotting, studies  # plotting: ImportError naming the extra
+try:
+    import matplotlib  # noqa: F401  (checked here too: a stale eco_jax.plotting could hide it)
+except ImportError as e:  # one line naming the extra, not a bare ModuleNotFoundError
+    raise ImportError(
+        f"eco_jax.figures needs matplotlib: pip install 'eco-jax[notebooks]' ({e})"
+    ) from e
+
+from . import closed_loop, plotting, studies
 from .data import io
 
 if TYPE_CHECKING:
