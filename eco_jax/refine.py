@@ -288,9 +288,7 @@ def refine(
             if jnp.issubdtype(jnp.asarray(plans).dtype, jnp.floating)
             else "float32"
         )
-    x64 = np.dtype(dtype) == np.float64 and not jax.config.jax_enable_x64
-    ctx = jax.enable_x64(True) if x64 else contextlib.nullcontext()
-    with ctx:
+    with precision(dtype):
         out = _refine(
             plans, history, history_mask, weights, boundary, config, dtype, dt, turn, guard, limits
         )
@@ -299,6 +297,13 @@ def refine(
         # jax.device_get (measured; it dominated the closed-loop latency)
         out = RefineResult(*(np.asarray(a) for a in out))
     return out
+
+
+def precision(dtype):
+    """A context in which `dtype` arrays keep their precision: x64 on for "float64" when the
+    caller has not enabled it, else nothing (refine, ``Refiner`` and the adapters use it)."""
+    x64 = np.dtype(dtype) == np.float64 and not jax.config.jax_enable_x64
+    return jax.enable_x64(True) if x64 else contextlib.nullcontext()
 
 
 def _solver_config(solver) -> gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig:

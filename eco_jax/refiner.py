@@ -11,9 +11,6 @@ The result is ``refine``'s, bit for bit: the same jitted program (``refine._solv
 lowered and compiled for the given shapes, dtype and options, and called directly.
 """
 
-import contextlib
-
-import jax
 import numpy as np
 
 from . import cost
@@ -27,6 +24,7 @@ from .refine import (
     _solver_config,
     _validate,
     check_guard,
+    precision,
 )
 from .trajectory import DEFAULT_DT
 
@@ -92,7 +90,7 @@ class Refiner:
         self._limits = Limits(*(np.asarray(v, self._np_dtype) for v in limits_preset(limits)))
         self._ones = np.ones(self.batch + (k,), bool)
         self._zeros = np.zeros(self.history_shape, self._np_dtype)
-        with self._precision():
+        with precision(self.dtype):
             self._compiled = _solve_batch.lower(
                 probe,
                 self._zeros,
@@ -105,10 +103,6 @@ class Refiner:
                 turn=self._turn,
                 guard=self._guard,
             ).compile()
-
-    def _precision(self):
-        x64 = self._np_dtype == np.float64 and not jax.config.jax_enable_x64
-        return jax.enable_x64(True) if x64 else contextlib.nullcontext()
 
     def _cast_weights(self, weights) -> cost.Weights:
         w = cost.Weights(*(np.asarray(v, self._np_dtype) for v in weights))
@@ -163,6 +157,6 @@ class Refiner:
         if weights is not None:
             _validate(p, None, None, weights, 1.0)
             w = self._cast_weights(weights)
-        with self._precision():
+        with precision(self.dtype):
             out = self._compiled(p, h, m, w, self._dt, self._limits)
         return RefineResult(*(np.asarray(a) for a in out))

@@ -18,7 +18,6 @@ Notation
                      (cos(yaw / 2), 0, 0, sin(yaw / 2))
 """
 
-import contextlib
 import functools
 from typing import NamedTuple
 
@@ -31,7 +30,7 @@ from ..cost import Weights, check_turn
 from ..data.logs import _history, interpolate_poses
 from ..frames import from_ego, to_ego
 from ..metrics.deficit import Limits, limits_preset
-from ..refine import _solve_batch, _solver_config, check_guard
+from ..refine import _solve_batch, _solver_config, _validate, check_guard, precision
 from ..trajectory import wrap
 from ._pad import pad_log
 
@@ -112,9 +111,8 @@ class AlpasimAdapter:
         self.boundary = check_boundary(Boundary(*boundary))
         self._config = _solver_config(solver)
         f = np.dtype(dtype)
+        _validate(np.zeros((3, 3)), None, None, weights, self.dt)  # refine's checks, one plan
         self._weights = Weights(*(np.asarray(w, f) for w in weights))
-        if any(w.shape != () or not np.isfinite(w) or w < 0 for w in self._weights):
-            raise ValueError(f"weights must be finite scalars >= 0, got {weights}")
         self._limits = Limits(*(np.asarray(v, f) for v in limits_preset("paper")))
         self._t: list[int] = []
         self._q: list[np.ndarray] = []
@@ -142,10 +140,6 @@ class AlpasimAdapter:
                 f"now = {now_us} us lies outside the egomotion [{self._t[0]}, {self._t[-1]}] us"
             )
         return pad_log(times, np.stack(self._q))  # a few buffer shapes, compiled once each
-
-    def _precision(self):
-        x64 = self.dtype == "float64" and not jax.config.jax_enable_x64
-        return jax.enable_x64(True) if x64 else contextlib.nullcontext()
 
     def refine(self, plan: Trajectory, now_us: int) -> Trajectory:
         """Refine a driver trajectory at time `now_us` (see the module Notation).
@@ -180,7 +174,7 @@ class AlpasimAdapter:
         fixed = dict(k=self.k, dt=self.dt, n=n, boundary=self.boundary, config=self._config)
         m = len(ts)
         rel_p, world_p = pad_log(rel, world)  # M padded too: one compile per horizon, any M
-        with self._precision():
+        with precision(self.dtype):
             f = np.dtype(self.dtype)
             origin, out_world = _step(
                 times.astype(f), poses.astype(f), rel_p.astype(f), world_p.astype(f),
