@@ -30,14 +30,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-try:
-    import matplotlib  # noqa: F401  (checked here too: a stale eco_jax.plotting could hide it)
-except ImportError as e:  # one line naming the extra, not a bare ModuleNotFoundError
-    raise ImportError(
-        f"eco_jax.figures needs matplotlib: pip install 'eco-jax[notebooks]' ({e})"
-    ) from e
-
-from . import closed_loop, plotting, studies
+from . import closed_loop, plotting, studies  # plotting: an ImportError naming the extra
 from .data import io
 
 if TYPE_CHECKING:

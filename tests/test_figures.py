@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+import eco_jax
 from eco_jax import cli, closed_loop, studies
 
 EXPECTED = {  # docs/figures, as listed in README.md
@@ -45,6 +46,8 @@ def test_figures_command_without_matplotlib_names_the_extra(x64, tmp_path, monke
             ("eco_jax.figures", "eco_jax.plotting")
         ):
             monkeypatch.delitem(sys.modules, name)
+    for attr in ("figures", "plotting"):  # else `from . import plotting` reuses the old module
+        monkeypatch.delattr(eco_jax, attr, raising=False)
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
     assert cli.main(["figures", str(tmp_path / "figs")]) != 0
     err = capsys.readouterr().err.strip().splitlines()
