@@ -29,9 +29,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # scipy's fair single-thread
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -60,23 +58,6 @@ def moving_plans(n: int, b: int, seed: int = 0):
     keep = np.flatnonzero(speed > MIN_SPEED)
     keep = keep[np.arange(b) % len(keep)]
     return plans[keep], hist[keep], mask[keep]
-
-
-def _scipy_child(n: int, k: int, b: int, out: str) -> int:
-    plans, hist, mask = moving_plans(n, b)
-    j, it, t = scipy_reference(plans[:k], hist[:k], mask[:k])
-    np.savez(out, j=j, it=it, t=t)
-    return 0
-
-
-def scipy_in_own_process(n: int, k: int, b: int):
-    """scipy's objectives, iterations and per-plan times on the first k plans (a subprocess)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        out = os.path.join(tmp, "scipy.npz")
-        cmd = [sys.executable, __file__, "--scipy-child", str(n), str(k), str(b), out]
-        subprocess.run(cmd, check=True)
-        d = np.load(out)
-        return d["j"], d["it"], d["t"]
 
 
 def _call(plans, hist, mask, solver, dtype):
@@ -140,12 +121,8 @@ def main(argv=None) -> int:
     p.add_argument("--solvers", nargs="*", default=list(SOLVERS), choices=list(SOLVERS))
     p.add_argument("--scipy-plans", type=int, default=100)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--scipy-child", nargs=4, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)  # before the plans: the child must load the same
-    if args.scipy_child:
-        n, k, b, out = args.scipy_child
-        return _scipy_child(int(n), int(k), int(b), out)
+    jax.config.update("jax_enable_x64", True)
     if args.quick:
         args.sizes, args.ns, args.dtypes, args.scipy_plans = [1, 256], [6], ["float64"], 20
     solvers = {s: SOLVERS[s] for s in args.solvers}
@@ -165,7 +142,8 @@ def main(argv=None) -> int:
     for n in args.ns:
         data = moving_plans(n, bmax)
         k = min(args.scipy_plans, bmax)
-        ref = scipy_in_own_process(n, k, bmax)
+        p, h, m = data
+        ref = scipy_reference(p[:k], h[:k], m[:k])  # in a process of its own (no JAX there)
         j_ref, it_ref, t_ref = ref
         print(
             f"| scipy | - | {n} | float64 | - | {np.mean(t_ref) * 1e6:.0f} "
