@@ -13,6 +13,14 @@ from . import helpers, reference
 VARIANTS = list(itertools.product(("history", "first_waypoint"), ("pinned", "free")))
 
 
+def _central_difference(values, x, problem, eps=1e-6):
+    """dJ/dx by central differences, every entry of x at once (`values` maps a stack of x)."""
+    steps = eps * np.eye(x.size).reshape((x.size,) + x.shape)
+    fp = np.asarray(values(jnp.asarray(x + steps), problem))
+    fm = np.asarray(values(jnp.asarray(x - steps), problem))
+    return ((fp - fm) / (2 * eps)).reshape(x.shape)
+
+
 def _cases():
     """(candidate, x0, history, history_mask) from real logs and random walks, partial histories."""
     plans, hist, mask, _ = helpers.real_plans(limit=12, seed=3)
@@ -69,11 +77,7 @@ def test_grad_matches_central_differences(x64, start, end):
     for x, x0, h, m in CASES[:6]:
         problem = boundary.make_problem(jnp.asarray(x0), h, m, bc)
         g = np.asarray(_grad(jnp.asarray(x), problem))
-        eps = 1e-6
-        steps = eps * np.eye(x.size).reshape((x.size,) + x.shape)
-        fp = np.asarray(_values(jnp.asarray(x + steps), problem))
-        fm = np.asarray(_values(jnp.asarray(x - steps), problem))
-        fd = ((fp - fm) / (2 * eps)).reshape(x.shape)
+        fd = _central_difference(_values, x, problem)
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
 
 
@@ -243,11 +247,7 @@ def test_turn_variant_grad_matches_central_differences(x64, turn):
         problem = _turn_problem(x0, h, m, bc, 0.5)
         opened += int(float(cost.terms(jnp.asarray(x), problem, turn=turn).turn_penalty) > 0)
         g = np.asarray(grad(jnp.asarray(x), problem))
-        eps = 1e-6
-        steps = eps * np.eye(x.size).reshape((x.size,) + x.shape)
-        fp = np.asarray(values(jnp.asarray(x + steps), problem))
-        fm = np.asarray(values(jnp.asarray(x - steps), problem))
-        fd = ((fp - fm) / (2 * eps)).reshape(x.shape)
+        fd = _central_difference(values, x, problem)
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(fd).max()))
     assert turn == "none" or opened >= 3, "too few cases with an open scaled-turn gate"
 
