@@ -29,6 +29,7 @@ Lateral acceleration a_lat = v w and jerk magnitude J = d|(a, a_lat)|/dt are def
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .._types import Array, Bool, Float, ScalarLike, check_real
@@ -181,9 +182,16 @@ def violations(
             `limits` is unknown; naming it.
     """
     poses, history, history_mask, dt = _check_plan_args(poses, history, history_mask, dt)
-    poses = as_poses(poses)
+    return _violations(poses, history, history_mask, dt, limits_preset(limits))
+
+
+@jax.jit
+def _violations(poses, history, history_mask, dt, limits: Limits) -> Violations:
+    """``violations`` after the argument checks, compiled (one program per shape when called
+    eagerly, instead of some forty small ones); `limits` is a pytree, its bounds traced."""
+    poses = as_poses(jnp.asarray(poses))
     seq, valid = _sequence(poses, history, history_mask)
-    viol = limit_violations(kinematics(seq, dt, valid), limits_preset(limits))
+    viol = limit_violations(kinematics(seq, dt, valid), limits)
     n = poses.shape[-2]
     return Violations(*(v[..., -n:] for v in viol))
 
@@ -207,8 +215,13 @@ def deficit(
         ValueError: as ``violations``.
     """
     poses, history, history_mask, dt = _check_plan_args(poses, history, history_mask, dt)
-    poses = as_poses(poses)
-    viol = violations(poses, history, history_mask, dt, limits)
+    return _deficit(poses, history, history_mask, dt, limits_preset(limits))
+
+
+@jax.jit
+def _deficit(poses, history, history_mask, dt, limits: Limits) -> Array:
+    poses = as_poses(jnp.asarray(poses))
+    viol = _violations(poses, history, history_mask, dt, limits)
     return jnp.mean(viol.any, axis=-1).astype(poses.dtype)
 
 

@@ -26,6 +26,7 @@ smooths its derivatives with a Savitzky-Golay filter; eco_jax uses the plain dif
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .._types import Array, Bool, Float, ScalarLike, check_real
@@ -98,11 +99,20 @@ def kinematics(
     Raises:
         ValueError: an argument is not a real numeric array (``valid``: or bool), naming it.
     """
-    poses = jnp.asarray(check_real(poses, "poses"))
+    poses = check_real(poses, "poses")
     check_real(dt, "dt")
+    if valid is not None:
+        valid = check_real(valid, "valid", mask=True)
+    return _kinematics(poses, dt, valid)
+
+
+@jax.jit
+def _kinematics(poses, dt, valid) -> Kinematics:
+    """``kinematics`` after the argument checks, compiled: called eagerly (a study, a notebook),
+    it is one program per shape instead of some thirty small ones, each compiled on first use."""
+    poses = jnp.asarray(poses)
     if valid is None:
         valid = jnp.ones(poses.shape[:-1], bool)
-    valid = check_real(valid, "valid", mask=True)
     valid = jnp.broadcast_to(jnp.asarray(valid, bool), poses.shape[:-1])
     p, theta = poses[..., :2], poses[..., 2]
     prev_p = jnp.concatenate([p[..., :1, :], p[..., :-1, :]], axis=-2)
