@@ -203,12 +203,14 @@ def fresh(tmp_path_factory):
 def _env(bin_dir: Path) -> dict:
     """The fresh venv's environment: cold, as on a new machine.
 
-    No persistent compilation cache: not the test run's shared one (``JAX_COMPILATION_CACHE_*``
-    from conftest: its eviction needs the ``filelock`` package, which the plain install does
-    not have), and not the CLI's (two commands run at once, and without eviction jax writes
-    cache entries unlocked).
+    Not the test run's shared compilation cache (``JAX_COMPILATION_CACHE_*`` from conftest), but
+    the CLI's own, in a directory that starts empty, as ``~/.cache/eco_jax/xla`` does for a new
+    user: the first command that compiles a program stores it, the later ones load it. The CLI
+    bounds that cache, so jax locks it (``filelock`` is a dependency), and the two commands that
+    run at once here share it safely. XLA optimises as it does for a user (conftest's
+    fast-compile setting is not passed on).
     """
-    drop = ("PYTHONPATH", "VIRTUAL_ENV", "ECO_JAX_TEST_XLA_CACHE")
+    drop = ("PYTHONPATH", "VIRTUAL_ENV", "ECO_JAX_TEST_XLA_CACHE", "JAX_DISABLE_MOST_OPTIMIZATIONS")
     env = {
         k: v
         for k, v in os.environ.items()
@@ -218,7 +220,7 @@ def _env(bin_dir: Path) -> dict:
         PATH=f"{bin_dir}{os.pathsep}{env.get('PATH', '')}",
         VIRTUAL_ENV=str(bin_dir.parent),
         PYTHONNOUSERSITE="1",
-        ECO_JAX_CACHE="0",
+        ECO_JAX_CACHE=str(bin_dir.parent.parent / "eco-jax-cache"),
         MPLBACKEND="Agg",
     )
     return env
