@@ -19,12 +19,35 @@ import pytest  # noqa: E402
 
 def pytest_addoption(parser):
     parser.addoption("--dtype", default="float64", choices=("float32", "float64"))
+    parser.addoption(
+        "--xla-opt",
+        default="fast-compile",
+        choices=("fast-compile", "full"),
+        help="fast-compile (default): XLA's backend optimisation off (LLVM -O0), as a debug "
+        "build; full: the optimised code that users run",
+    )
 
 
 def pytest_configure(config):
     jax.config.update("jax_enable_x64", config.getoption("--dtype") == "float64")
     jax.config.update("jax_numpy_rank_promotion", "raise")
+    _fast_compile(config)
     _share_compilation_cache(config)
+
+
+# The suite is compile-bound: most tests compile a solver for a few small solves. With XLA's
+# backend optimisation off (``jax_disable_most_optimizations``: LLVM at -O0 and no expensive
+# passes; the HLO passes, which decide the arithmetic, still run) a compile takes about 35 %
+# less and the small solves run up to 2.6x slower, which on this suite is about 25 % less
+# wall time (issue 15: tests/test_lbfgs, test_lm_lanes, test_gauss_newton: 367 -> 276 s on
+# 2 cores). Results agree with the optimised build to rounding (no fast-math either way).
+# The optimised build still runs in CI: the bench smoke runs after the suite (``.ci/run``) and
+# the fresh-install test's commands compile as a user's do; ``--xla-opt full`` runs the whole
+# suite on it. Subprocesses (CLI tests, notebook kernels) inherit the choice by environment.
+def _fast_compile(config):
+    fast = config.getoption("--xla-opt") == "fast-compile"
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if fast else "0"
+    jax.config.update("jax_disable_most_optimizations", fast)
 
 
 # One persistent XLA compilation cache per test run, created empty by the first process (the
@@ -56,6 +79,33 @@ def pytest_unconfigure(config):
     path = getattr(config, "_eco_jax_cache_owner", None)
     if path is not None:
         shutil.rmtree(path, ignore_errors=True)
+
+
+# ``-n 2`` hands out whole files (pyproject addopts: ``--dist loadfile``): the tests of a file
+# share one process, so a program their tests have in common is traced and compiled once and a
+# module fixture is built once, not once per worker. The files go out longest first (measured
+# sums of their test times, 2026-12-15, on 2 cores), so that no long file starts last while the
+# other worker idles; the rest keep their order.
+_LONGEST_FIRST = (
+    "test_lbfgs.py",
+    "test_fresh_install.py",
+    "test_notebooks.py",
+    "test_lm_lanes.py",
+    "test_refine.py",
+    "test_implicit_diff.py",
+    "test_figures.py",
+    "test_gauss_newton.py",
+    "test_tune.py",
+    "test_proxy.py",
+    "test_refiner.py",
+    "test_cost.py",
+    "test_studies.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: same order within
 
 
 @pytest.fixture

@@ -1,7 +1,7 @@
 """Tests of the Levenberg-Marquardt backend (eco_jax.solvers.gauss_newton) and refine(solver="lm").
 
-References: scipy.optimize.minimize L-BFGS-B on the same objective (value and gradient of
-``cost.solver_objective`` over the free rows, the pinned endpoint held), central finite
+References: scipy.optimize.minimize L-BFGS-B on the independent numpy objective of
+``tests/reference.py`` (the pinned endpoint held), jax.hessian of the objective, central finite
 differences for the implicit gradients, and hand-checked invariants (pins, state structure).
 """
 
@@ -9,14 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import scipy.optimize
 
 import eco_jax as eco
 from eco_jax import cost
 from eco_jax.boundary import Boundary, make_problem
 from eco_jax.solvers import GaussNewtonConfig, gauss_newton
 
-from . import helpers
+from . import helpers, reference
 
 
 def _problem(i=0, n=6):
@@ -24,21 +23,6 @@ def _problem(i=0, n=6):
     return make_problem(
         jnp.asarray(plans[i]), jnp.asarray(hist[i]), jnp.asarray(mask[i]), Boundary()
     )
-
-
-def _scipy_objective(problem, weights):
-    """Minimise J over the free rows with scipy L-BFGS-B; return the final J."""
-    ref = np.asarray(problem.ref)
-    n = ref.shape[0]
-    vg = jax.jit(jax.value_and_grad(cost.eco_objective))
-
-    def fun(v):
-        x = jnp.asarray(np.concatenate([v.reshape(n - 1, 3), ref[-1:]]))
-        j, g = vg(x, problem, weights)
-        return float(j), np.asarray(g[:-1]).ravel()
-
-    res = scipy.optimize.minimize(fun, ref[:-1].ravel(), jac=True, method="L-BFGS-B")
-    return res.fun
 
 
 def test_state_structure_is_stable():
@@ -109,15 +93,13 @@ def test_implicit_gradient_matches_finite_differences(x64):
 
 @pytest.mark.slow
 def test_objective_matches_scipy_on_real_logs(x64):
+    """The LM solve against scipy L-BFGS-B on the independent numpy objective (tests/reference:
+    no eco_jax code on the reference side) on 200 real-log plans (test_refine: another seed)."""
     plans, hist, mask, _ = helpers.real_plans(n=6, stride=0.5, limit=200, seed=0)
     res = eco.refine(plans, hist, mask, solver="lm")
-    w = cost.Weights()
     ok = []
     for i in range(len(plans)):
-        problem = make_problem(
-            jnp.asarray(plans[i]), jnp.asarray(hist[i]), jnp.asarray(mask[i]), Boundary()
-        )
-        j_ref = _scipy_objective(problem, w)
+        j_ref = reference.scipy_refine_fast(plans[i], hist[i], mask[i])[1]
         ok.append(res.objective[i] <= j_ref + 1e-6 * abs(j_ref))
     assert len(ok) >= 190
     assert np.mean(ok) >= 0.99, f"agreement {np.mean(ok):.3f}"
