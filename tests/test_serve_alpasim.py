@@ -642,3 +642,16 @@ def test_cli_serve_alpasim_options():
         )
         == ProxyConfig()
     )
+
+
+def test_warm_up_leaves_the_heap_frozen(x64):
+    """``warm_up`` compiles the refine path, then freezes every object alive, so that a full
+    garbage collection during a ``drive`` call no longer scans jax's and grpc's objects."""
+    import gc
+
+    gc.unfreeze()
+    try:
+        assert alpasim_serve.warm_up(ProxyConfig(), horizons_s=(3.0,)) > 0
+        assert gc.get_freeze_count() > 10_000
+    finally:
+        gc.unfreeze()

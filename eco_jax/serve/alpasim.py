@@ -39,6 +39,7 @@ parallel and one session's calls are serialised.
 
 import contextlib
 import dataclasses
+import gc
 import logging
 import signal
 import threading
@@ -424,6 +425,11 @@ def warm_up(config: ProxyConfig, horizons_s: tuple[float, ...] = (3.0, 6.4)) -> 
     """Compile what a first ``drive`` would (history buffers of 8 to 64 poses, the ECO grid of
     each horizon) on a synthetic straight drive, so no runtime deadline pays for it.
 
+    Then it moves every object alive (jax, grpc, the compiled programs: about 200,000) out of
+    the garbage collector's reach (``gc.freeze``): a full collection, which the per-call
+    protobuf objects trigger now and then, scanned them all, a 50-60 ms pause inside whichever
+    ``drive`` call it hit (0.01 ms once frozen; Intel Xeon, 2026-12-15).
+
     Returns:
         Seconds spent.
     """
@@ -440,6 +446,8 @@ def warm_up(config: ProxyConfig, horizons_s: tuple[float, ...] = (3.0, 6.4)) -> 
                 pos = np.stack([x + 5.0 * rel * US, 0.2 * np.sin(rel * US), 0 * rel], -1)
                 quat = np.tile([1.0, 0.0, 0.0, 0.0], (len(rel), 1))
                 ad.refine(Trajectory(now + rel, pos, quat), now)
+    gc.collect()
+    gc.freeze()
     return time.perf_counter() - t0
 
 
