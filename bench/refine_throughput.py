@@ -12,7 +12,9 @@ thread; timed on the first ``--scipy-plans`` plans and extrapolated per plan), t
 objective agreement on those plans: the fraction with eco objective <= scipy's + rtol |scipy's|
 (rtol 1e-6 in float64, 1e-4 in float32, the float32 tolerance of the solvers). The B = 1 row is
 the closed-loop latency: one plan per call, the median of 3 passes over the first 20 plans after
-one warm-up pass, against the median scipy time of the same 20 plans. Every row is run for each
+one warm-up pass, against the median scipy time of the same 20 plans; the row after it times
+the same calls through ``eco.Refiner`` (compiled once for one plan, no per-call option checks;
+its compile column is the construction, which compiles). Every row is run for each
 turn-penalty variant of ``--turns`` (default "paper" and "scaled", eco_jax issue 16), each
 against scipy on the same variant of the objective.
 """
@@ -100,6 +102,26 @@ def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver, label=None):
             f"| {1 / warm:.0f} | {np.median(res.iterations):.0f}/"
             f"{res.iterations.max()} | {ref_one * 1e3:.2f} | {ref_one / warm:.1f} "
             f"| {agree * 100:.1f}% |",
+            flush=True,
+        )
+        # the same plans through eco.Refiner (compiled once for one unbatched plan: the entry
+        # point of the adapters and the gRPC proxy); same program, so the same iterations
+        t0 = time.perf_counter()
+        one = eco.Refiner(plans.shape[-2], hist.shape[-2], batch=(), d=plans.shape[-1],
+                          solver=solver, dtype=dtype, turn=turn)  # fmt: skip
+        comp_r = time.perf_counter() - t0
+        lat_r = []
+        for r in range(4):
+            for i in range(m):
+                t0 = time.perf_counter()
+                one(plans[i], hist[i], mask[i])
+                if r:
+                    lat_r.append(time.perf_counter() - t0)
+        warm_r = float(np.median(lat_r))
+        print(
+            f"| {label}, `eco.Refiner` | 1 (latency) | {n} | {dtype} | {comp_r:.1f} "
+            f"| {warm_r * 1e6:.0f} | {1 / warm_r:.0f} | (same) | {ref_one * 1e3:.2f} "
+            f"| {ref_one / warm_r:.1f} | (same) |",
             flush=True,
         )
         return warm, res.iterations
