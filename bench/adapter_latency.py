@@ -6,8 +6,11 @@ poses are the log's, the driver's plan is the logged future (N = 6 at 0.5 s for 
 poses to 3 s for AlpaSim) with emulated policy noise (``eco_jax.emulate``). Each adapter is called
 once per step, as a simulator client would. Columns:
 
-- ms / call: median and 90th percentile wall time of one adapter call after the first (compile)
-  call, the whole call (frame changes, resampling, history, refine, conversion back);
+- ms / call: median and 90th percentile wall time of one adapter call, the whole call (frame
+  changes, resampling, history, refine, conversion back), timed on a second pass over each scene:
+  the first pass compiles what the replay needs (the first call, and the AlpaSim adapter's
+  egomotion buffer at each padded length it reaches, which with 8 steps fell inside the timed
+  calls and put a compile in the p90);
 - endpoint moved: the largest distance between the returned and the given final waypoint (ECO
   pins it: 0 up to float round-off);
 - uses history: mean change of the returned plan when the executed past is replaced by a
@@ -60,7 +63,7 @@ def _info(pose, t):
 
 
 def _stats(ts):
-    ts = np.asarray(ts[1:]) * 1e3  # drop the compile call
+    ts = np.asarray(ts) * 1e3
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
@@ -143,6 +146,7 @@ def main() -> None:
     rows = {"hugsim": ([], [], []), "alpasim": ([], [], [])}
     for log in _logs(args.quick):
         for name, fn in (("hugsim", bench_hugsim), ("alpasim", bench_alpasim)):
+            fn(log, key, steps)  # untimed: compiles every shape of the replay
             ts, moved, diffs = fn(log, key, steps)
             rows[name][0].extend(ts), rows[name][1].extend(moved), rows[name][2].extend(diffs)
     print(f"# eco_jax simulator adapters, {datetime.date.today()}, {os.cpu_count()} cores, "
