@@ -6,12 +6,23 @@ from eco_jax import cli
 
 
 def test_setup_jax_points_the_compile_cache_at_eco_jax_cache(tmp_path, monkeypatch):
-    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_enable_x64)
+    """The cache goes where ECO_JAX_CACHE says, bounded (so jax locks it with filelock, a core
+    dependency: commands side by side never read a half-written entry), or is left off."""
+    before = (
+        jax.config.jax_compilation_cache_dir,
+        jax.config.jax_enable_x64,
+        jax.config.jax_compilation_cache_max_size,
+    )
     try:
         monkeypatch.setenv("ECO_JAX_CACHE", str(tmp_path / "xla"))
         cli._setup_jax("float64")
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "xla")
         assert jax.config.jax_enable_x64
+        assert jax.config.jax_compilation_cache_max_size == cli.CACHE_MAX_BYTES > 0
+        from jax._src import lru_cache  # jax's cache class: bounded means locked
+
+        cache = lru_cache.LRUCache(str(tmp_path / "probe"), max_size=cli.CACHE_MAX_BYTES)
+        assert cache.eviction_enabled and (tmp_path / "probe").is_dir()
         jax.config.update("jax_compilation_cache_dir", None)
         monkeypatch.setenv("ECO_JAX_CACHE", "0")  # off: the setting is left alone
         cli._setup_jax("float64")
@@ -19,6 +30,7 @@ def test_setup_jax_points_the_compile_cache_at_eco_jax_cache(tmp_path, monkeypat
     finally:
         jax.config.update("jax_compilation_cache_dir", before[0])
         jax.config.update("jax_enable_x64", before[1])
+        jax.config.update("jax_compilation_cache_max_size", before[2])
 
 
 def test_every_refining_command_takes_turn_and_guard():
