@@ -79,6 +79,19 @@ def time_refine(plans, hist, mask, solver, dtype, repeats, turn="paper"):
     return res, max(first - warm, 0.0), warm
 
 
+def _latency(call, plans, hist, mask, m):
+    """Median seconds of `call(plan, history, mask)` on one plan: a warm-up pass over the first
+    `m` plans, then 3 timed passes."""
+    lat = []
+    for r in range(4):
+        for i in range(m):
+            t0 = time.perf_counter()
+            call(plans[i], hist[i], mask[i])
+            if r:
+                lat.append(time.perf_counter() - t0)
+    return float(np.median(lat))
+
+
 def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver, label=None):
     """Time one (turn, B, N, dtype) cell and print its table row (first column `label`)."""
     label = turn if label is None else label
@@ -86,14 +99,11 @@ def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver, label=None):
     rtol = 1e-6 if dtype == "float64" else 1e-4
     if b == 1:  # warm latency: one plan per call, the closed-loop use
         _, comp, _ = time_refine(plans[:1], hist[:1], mask[:1], solver, dtype, 1, turn)
-        lat, m = [], min(20, k)
-        for r in range(4):  # the first pass warms up; then 3 passes over m plans
-            for i in range(m):
-                t0 = time.perf_counter()
-                eco.refine(plans[i], hist[i], mask[i], solver=solver, dtype=dtype, turn=turn)
-                if r:
-                    lat.append(time.perf_counter() - t0)
-        warm = float(np.median(lat))
+        m = min(20, k)
+        warm = _latency(
+            lambda p, h, q: eco.refine(p, h, q, solver=solver, dtype=dtype, turn=turn),
+            plans, hist, mask, m,
+        )  # fmt: skip
         ref_one = float(np.median(t_ref[:m]))
         res = eco.refine(plans[:k], hist[:k], mask[:k], solver=solver, dtype=dtype, turn=turn)
         agree = np.mean(res.objective <= j_ref + rtol * np.abs(j_ref))
@@ -110,14 +120,7 @@ def _row(turn, b, n, dtype, plans, hist, mask, k, ref, solver, label=None):
         one = eco.Refiner(plans.shape[-2], hist.shape[-2], batch=(), d=plans.shape[-1],
                           solver=solver, dtype=dtype, turn=turn)  # fmt: skip
         comp_r = time.perf_counter() - t0
-        lat_r = []
-        for r in range(4):
-            for i in range(m):
-                t0 = time.perf_counter()
-                one(plans[i], hist[i], mask[i])
-                if r:
-                    lat_r.append(time.perf_counter() - t0)
-        warm_r = float(np.median(lat_r))
+        warm_r = _latency(one, plans, hist, mask, m)
         print(
             f"| {label}, `eco.Refiner` | 1 (latency) | {n} | {dtype} | {comp_r:.1f} "
             f"| {warm_r * 1e6:.0f} | {1 / warm_r:.0f} | (same) | {ref_one * 1e3:.2f} "
