@@ -11,6 +11,8 @@ import numpy as np
 
 from .policies import cli as policies_cli
 
+CACHE_MAX_BYTES = 2 << 30  # the CLI's compilation cache: 2 GiB, least recently used go first
+
 
 def _setup_jax(dtype: str) -> None:
     """x64 as asked, and jax's persistent compilation cache for the CLI: a second run of a
@@ -32,9 +34,6 @@ def _setup_jax(dtype: str) -> None:
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
-CACHE_MAX_BYTES = 2 << 30  # the CLI's compilation cache: 2 GiB, least recently used go first
 
 
 TURNS = ("paper", "scaled", "none")  # cost.TURNS (not imported: the parser loads no jax)
