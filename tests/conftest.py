@@ -14,7 +14,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("ECO_JAX_CACHE", "0")  # CLI tests: no persistent compile cache in $HOME
 
 import jax  # noqa: E402
+import jaxlib.version  # noqa: E402
 import pytest  # noqa: E402
+from jax._src import xla_bridge  # noqa: E402
 
 
 def pytest_addoption(parser):
@@ -41,13 +43,36 @@ def pytest_configure(config):
 # less and the small solves run up to 2.6x slower, which on this suite is about 25 % less
 # wall time (issue 15: tests/test_lbfgs, test_lm_lanes, test_gauss_newton: 367 -> 276 s on
 # 2 cores). Results agree with the optimised build to rounding (no fast-math either way).
-# The optimised build still runs in CI: the bench smoke runs after the suite (``.ci/run``) and
-# the fresh-install test's commands compile as a user's do; ``--xla-opt full`` runs the whole
-# suite on it. Subprocesses (CLI tests, notebook kernels) inherit the choice by environment.
+# The optimised build still runs in CI: the bench smoke runs after the suite (``.ci/run``), and
+# so do the bit-for-bit checks between two programs (marker ``exact_arithmetic``) once more
+# under ``--xla-opt full``, which runs the whole suite on it. Subprocesses (CLI commands, the
+# fresh-install venv's, notebook kernels) inherit the choice by environment.
+#
+# Fast-compile also turns XLA's CPU fusion emitters (the MLIR ones, on by default) off for the
+# legacy elemental emitter (``--xla_cpu_use_fusion_emitters=false`` in ``XLA_FLAGS``). Measured
+# on 256 real-log plans (Intel Xeon, 2026-12-15, fast-compile both ways): LM compile 4.3 ->
+# 1.7 s and L-BFGS 6.7 -> 4.4 s, the warm solve no slower (17.8 -> 10.0 ms and 25.3 -> 16.0 ms),
+# plans equal to 1.4e-14. The README's test command: 894-982 s -> 537 s (fresh-install test
+# 213 -> 111 s). Two programs that compute the same thing in different forms can then differ
+# by an ulp (``helpers.assert_same_arithmetic``). XLA aborts the process on a flag it does not
+# know, so it is set only for the jaxlib minor release it was measured on.
+_EMITTER_FLAG = "--xla_cpu_use_fusion_emitters=false"
+_EMITTER_FLAG_JAXLIB = "0.10."
+
+
 def _fast_compile(config):
     fast = config.getoption("--xla-opt") == "fast-compile"
     os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if fast else "0"
     jax.config.update("jax_disable_most_optimizations", fast)
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    flags = [f for f in flags if not f.startswith("--xla_cpu_use_fusion_emitters")]
+    if fast and jaxlib.version.__version__.startswith(_EMITTER_FLAG_JAXLIB):
+        flags.append(_EMITTER_FLAG)
+    if xla_bridge.backends_are_initialized():  # XLA_FLAGS is read when the backend starts
+        raise pytest.UsageError("conftest: the XLA backend started before XLA_FLAGS was set")
+    os.environ["XLA_FLAGS"] = " ".join(flags)
+    # the suite's own flags, for the tests whose subprocesses replace XLA_FLAGS
+    os.environ["ECO_JAX_TEST_XLA_FLAGS"] = " ".join(f for f in flags if f == _EMITTER_FLAG)
 
 
 # One persistent XLA compilation cache per test run, created empty by the first process (the
@@ -84,22 +109,25 @@ def pytest_unconfigure(config):
 # ``-n 2`` hands out whole files (pyproject addopts: ``--dist loadfile``): the tests of a file
 # share one process, so a program their tests have in common is traced and compiled once and a
 # module fixture is built once, not once per worker. The files go out longest first (measured
-# sums of their test times, 2026-12-15, on 2 cores), so that no long file starts last while the
+# sums of their test times, 2026-12-15, 2 cores, fast-compile with the legacy emitter: 134 s
+# for the notebooks down to 22 s for test_stream), so that no long file starts last while the
 # other worker idles; the rest keep their order.
 _LONGEST_FIRST = (
-    "test_lbfgs.py",
-    "test_fresh_install.py",
     "test_notebooks.py",
+    "test_fresh_install.py",
+    "test_lbfgs.py",
     "test_lm_lanes.py",
+    "test_figures.py",
     "test_refine.py",
     "test_implicit_diff.py",
-    "test_figures.py",
     "test_gauss_newton.py",
     "test_tune.py",
-    "test_proxy.py",
-    "test_refiner.py",
+    "test_ray.py",
     "test_cost.py",
     "test_studies.py",
+    "test_operators.py",
+    "test_proxy.py",
+    "test_stream.py",
 )
 
 

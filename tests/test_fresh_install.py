@@ -207,10 +207,12 @@ def _env(bin_dir: Path) -> dict:
     the CLI's own, in a directory that starts empty, as ``~/.cache/eco_jax/xla`` does for a new
     user: the first command that compiles a program stores it, the later ones load it. The CLI
     bounds that cache, so jax locks it (``filelock`` is a dependency), and the two commands that
-    run at once here share it safely. XLA optimises as it does for a user (conftest's
-    fast-compile setting is not passed on).
+    run at once here share it safely. XLA compiles as in the rest of the suite (conftest's
+    ``--xla-opt``, passed on by ``JAX_DISABLE_MOST_OPTIMIZATIONS`` and ``XLA_FLAGS``): what this
+    test checks is what each command prints and returns, and the commands are compile-bound
+    (fast-compile: 213 -> 111 s). The optimised build a user gets runs in CI's bench smoke.
     """
-    drop = ("PYTHONPATH", "VIRTUAL_ENV", "ECO_JAX_TEST_XLA_CACHE", "JAX_DISABLE_MOST_OPTIMIZATIONS")
+    drop = ("PYTHONPATH", "VIRTUAL_ENV", "ECO_JAX_TEST_XLA_CACHE")
     env = {
         k: v
         for k, v in os.environ.items()

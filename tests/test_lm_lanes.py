@@ -257,6 +257,7 @@ def test_solve_headings_reaches_a_minimum_of_the_heading_terms(x64):
         )
 
 
+@pytest.mark.exact_arithmetic
 @pytest.mark.parametrize("hessian", ["gauss_newton", "hybrid"])
 def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hessian):
     """``update`` on the positions alone, with the heading objective as ``offset``, makes the
@@ -302,9 +303,9 @@ def test_position_iterations_equal_joint_iterations_at_solved_headings(x64, hess
         if k == 3:
             assert not np.asarray(sp.converged).all()
         xc, sc, _, lin = run_carried(xt[:2], lp_p, jnp.asarray(k))
-        np.testing.assert_array_equal(xc, xp)  # the same arithmetic, bit for bit
+        helpers.assert_same_arithmetic(xc, xp)  # the same arithmetic, bit for bit
         np.testing.assert_array_equal(sc.num_steps, sp.num_steps)
-        np.testing.assert_array_equal(sc.damping, sp.damping)
+        helpers.assert_same_arithmetic(sc.damping, sp.damping)
         want = lm_lanes_linearization.linearize_positions(xc, lp_p, hessian=False)
         np.testing.assert_allclose(lin.value, want.value, rtol=1e-12)
         np.testing.assert_allclose(lin.grad, want.grad, rtol=1e-9, atol=1e-12)

@@ -173,7 +173,7 @@ def test_ragged_input_wrong_n_passed_through(tmp_path):
 def _env(cache) -> dict:
     env = dict(os.environ)
     env.update(JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("ECO_JAX_TEST_XLA_FLAGS", "")  # the suite's, no device count
     return env
 
 
@@ -247,6 +247,7 @@ _SHARD_SCRIPT = textwrap.dedent(
 @pytest.mark.slow
 def test_sharded_over_two_host_devices_equals_one(tmp_path):
     env = _env(tmp_path / "cache")
+    # XLA's default emitters (helpers.SUITE_XLA_FLAGS): one device and two agree bit for bit
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     res = subprocess.run(
         [sys.executable, "-c", _SHARD_SCRIPT, str(helpers.ROOT)],
