@@ -247,7 +247,8 @@ _SHARD_SCRIPT = textwrap.dedent(
 @pytest.mark.slow
 def test_sharded_over_two_host_devices_equals_one(tmp_path):
     env = _env(tmp_path / "cache")
-    # XLA's default emitters (helpers.SUITE_XLA_FLAGS): one device and two agree bit for bit
+    # not the suite's legacy emitter (helpers.SUITE_XLA_FLAGS): with XLA's default emitters,
+    # which users run, one device and two agree bit for bit
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
     res = subprocess.run(
         [sys.executable, "-c", _SHARD_SCRIPT, str(helpers.ROOT)],
