@@ -157,6 +157,18 @@ def _parse_weights(text: str):
 
 def cmd_refine(args) -> int:
     """Refine a plan dataset IN into the output directory OUT (chunked, resumable)."""
+    from . import runtime
+
+    threads = None if args.cpu_threads == 0 else args.cpu_threads
+    if args.workers < 1 or args.cpu_threads < 0:
+        print(
+            f"eco-jax refine: error: --workers must be >= 1 and --cpu-threads >= 0, got "
+            f"{args.workers} and {args.cpu_threads}",
+            file=sys.stderr,
+        )
+        return 2
+    # this process's own pool (a no-op when jax already runs here, as under a Python caller)
+    pool_set = runtime.set_cpu_threads(threads, strict=False)
     _setup_jax(args.dtype)
     import jax
     from tqdm import tqdm
@@ -177,6 +189,8 @@ def cmd_refine(args) -> int:
         guard=args.guard,
     )
     devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
+    if args.workers > 1:
+        devices = None  # each worker refines on its one device
     src_rows = _count_rows(args.input)
     bar = tqdm(total=src_rows, unit="plan", unit_scale=True, smoothing=0.1, disable=args.quiet)
     resumed = [0]
@@ -188,14 +202,22 @@ def cmd_refine(args) -> int:
         bar.update(rows)
 
     try:
-        summary = stream.run(args.input, args.output, options, devices=devices, on_part=on_part)
+        summary = stream.run(
+            args.input, args.output, options, devices=devices, on_part=on_part,
+            workers=args.workers, worker_threads=threads,
+        )  # fmt: skip
     except ValueError as e:
         bar.close()
         print(f"eco-jax refine: error: {e}", file=sys.stderr)
         return 2
     bar.close()
     print(f"eco-jax refine: {summary.rows} rows -> {args.output} ({summary.parts} parts)")
-    print(f"  devices              {len(devices)}")
+    pool = "XLA default" if threads is None else f"{threads} thread" + "s" * (threads > 1)
+    if args.workers > 1:
+        print(f"  workers              {args.workers} processes, CPU pool {pool} each")
+    else:
+        own = pool if pool_set else f"XLA's, set before this command ({pool} not applied)"
+        print(f"  devices              {len(devices)}, CPU pool {own}")
     print(f"  resumed parts        {summary.parts_resumed}")
     print(f"  status               {summary.status}")
     print(f"  bad rows             {summary.bad_rows} {summary.bad_reasons}")
@@ -227,6 +249,18 @@ def _add_refine(sub) -> None:
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--n", type=int, default=None, help="expected N for a ragged plan column")
     p.add_argument("--devices", type=int, default=0, help="local devices to shard over (0: all)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes refining parts side by side (one per core is fastest; default 1)",
+    )
+    p.add_argument(
+        "--cpu-threads",
+        type=int,
+        default=1,
+        help="XLA CPU thread pool of each process (default 1, measured fastest; 0: XLA's own)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _variant_options(p)
     p.set_defaults(func=cmd_refine)

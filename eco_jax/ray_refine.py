@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import stream
+from . import runtime, stream
 from .data import io
 
 
@@ -32,10 +32,18 @@ class RefinePart:
     """A Ray Data callable class: refine whole parts given their indices (one compile per actor)."""
 
     def __init__(
-        self, source: str, options: stream.RefineOptions, n: int, x64: bool = True
+        self,
+        source: str,
+        options: stream.RefineOptions,
+        n: int,
+        x64: bool = True,
+        threads: int | None = 1,
     ) -> None:
         import jax
 
+        # one logical CPU per actor, so one XLA CPU thread (``runtime``: the fastest on 2 cores);
+        # a no-op in a worker process whose jax already runs
+        runtime.set_cpu_threads(threads, strict=False)
         jax.config.update("jax_enable_x64", x64)  # a fresh worker process: the caller's choice
         self.options, self.n = options, n
         self.source = io.PlanSource(source)

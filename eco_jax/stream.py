@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import runtime
 from .boundary import Boundary
 from .cost import Weights
 from .data import io
@@ -284,27 +285,44 @@ def run(
     *,
     devices: list | None = None,
     on_part: Callable[[int, int, bool], None] | None = None,
+    workers: int = 1,
+    worker_threads: int | None = 1,
 ) -> RunSummary:
     """Refine a dataset file or directory into a directory of output parts, resuming if asked.
 
     Parts already in `out_dir` (from a killed run with the same input and options, checked
-    against its manifest) are kept; the others are computed in order, each written to a
-    temporary file and renamed into place. The result is identical to an uninterrupted run.
+    against its manifest) are kept; the others are computed, each written to a temporary file
+    and renamed into place. The result is identical to an uninterrupted run, and to a run with
+    any number of workers.
+
+    Workers (``workers > 1``): the parts are shared out among that many worker processes
+    (``multiprocessing`` "spawn": none inherits this process's jax state), each refining whole
+    parts with a CPU thread pool of ``worker_threads`` (``eco_jax.runtime``; one thread and one
+    worker per core is the fastest on a 2-core CPU, bench/RESULTS.md) and writing them as the
+    single process would. Each worker compiles its program once. ``on_part`` is called here as
+    parts finish, in the order they finish.
 
     Args:
         source: input dataset (.npz, .parquet, or a directory of .parquet files).
         out_dir: output directory (``part-%05d.parquet``, ``_manifest.json``, ``_summary.json``).
         options: refine options; ``chunk_size`` sets the parts.
-        devices: devices to shard each chunk over (None: no sharding).
+        devices: devices to shard each chunk over (None: no sharding); only with one worker.
         on_part: called as ``on_part(index, rows, resumed)`` after each part (progress).
+        workers: processes refining parts side by side (1: this process, in order).
+        worker_threads: each worker's CPU pool size (None: XLA's own choice).
 
     Returns:
         RunSummary over the whole output.
 
     Raises:
-        ValueError: a schema error in the input (naming the column), or an output directory
-            holding a different run.
+        ValueError: a schema error in the input (naming the column), an output directory
+            holding a different run, or workers < 1, or devices given with workers > 1.
     """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    if workers > 1 and devices is not None and len(devices) > 1:
+        raise ValueError("devices (sharding) needs workers=1; each worker uses one device")
+    runtime.worker_env(worker_threads)  # validates worker_threads
     t0 = time.perf_counter()
     src, parts, n = open_parts(source, options)
     c = options.chunk_size
@@ -312,26 +330,93 @@ def run(
     stray = sorted(i for i in done if i >= parts)
     if stray:
         raise ValueError(f"{out_dir}: parts {stray} lie beyond the input's {parts} parts")
-    refined_rows = 0
+    todo = []
     for i in range(parts):
-        start, stop = i * c, min((i + 1) * c, src.num_rows)
         if i in done:
             if on_part is not None:
-                on_part(i, stop - start, True)
-            continue
-        table = src.read_rows(start, stop)
-        ds = io.table_to_dataset(table, default_dt=options.dt)
-        cols = refine_rows(ds, options, n=n, devices=devices)
-        null_plans = table.column("plan").is_null().to_numpy(zero_copy_only=False)
-        io.write_part(out_dir, i, io.output_columns(table, cols, null_plans))
-        refined_rows += int(np.sum(cols["status"] != BAD_ROW))
-        if on_part is not None:
-            on_part(i, stop - start, False)
+                on_part(i, min((i + 1) * c, src.num_rows) - i * c, True)
+        else:
+            todo.append(i)
+    if workers > 1 and len(todo) > 1:
+        refined_rows = _run_workers(
+            source, out_dir, options, n, todo, workers, worker_threads, on_part
+        )
+    else:
+        refined_rows = 0
+        for i in todo:
+            rows, refined = _refine_part(src, out_dir, options, n, i, devices)
+            refined_rows += refined
+            if on_part is not None:
+                on_part(i, rows, False)
     summary = _summarize(out_dir, parts, len(done), time.perf_counter() - t0, refined_rows)
     if summary.rows != src.num_rows:  # pragma: no cover - guarded by construction
         raise RuntimeError(f"{out_dir}: {summary.rows} output rows for {src.num_rows} input rows")
     io.write_summary(out_dir, summary._asdict())
     return summary
+
+
+def _refine_part(src, out_dir, options, n, i, devices=None) -> tuple[int, int]:
+    """Refine part `i` and write it; return (its rows, its refined rows)."""
+    c = options.chunk_size
+    start, stop = i * c, min((i + 1) * c, src.num_rows)
+    table = src.read_rows(start, stop)
+    ds = io.table_to_dataset(table, default_dt=options.dt)
+    cols = refine_rows(ds, options, n=n, devices=devices)
+    null_plans = table.column("plan").is_null().to_numpy(zero_copy_only=False)
+    io.write_part(out_dir, i, io.output_columns(table, cols, null_plans))
+    return stop - start, int(np.sum(cols["status"] != BAD_ROW))
+
+
+# the jax settings a worker copies from the process that starts it (x64 is set per chunk)
+_WORKER_CONFIG = (
+    "jax_compilation_cache_dir",
+    "jax_compilation_cache_max_size",
+    "jax_persistent_cache_min_compile_time_secs",
+)
+_worker_sources: dict = {}  # in a worker: the opened input, by path
+
+
+def _worker_init(config: dict, threads: int | None) -> None:
+    """A worker's start: its CPU pool size (before its backend starts) and the jax settings."""
+    runtime.set_cpu_threads(threads)
+    for key, value in config.items():
+        jax.config.update(key, value)
+
+
+def _worker_part(source, out_dir, options, n, i) -> tuple[int, int]:
+    src = _worker_sources.get(str(source))
+    if src is None:
+        src = _worker_sources[str(source)] = io.PlanSource(source)
+    return _refine_part(src, out_dir, options, n, i)
+
+
+def _run_workers(source, out_dir, options, n, todo, workers, threads, on_part) -> int:
+    """Parts `todo` on `workers` spawned processes; return the refined rows. The first error
+    of a worker cancels the parts not yet started and is raised here."""
+    import multiprocessing
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+
+    config = {k: getattr(jax.config, k) for k in _WORKER_CONFIG}
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+        initializer=_worker_init, initargs=(config, threads),
+    )  # fmt: skip
+    refined_rows = 0
+    try:
+        futures = {pool.submit(_worker_part, source, out_dir, options, n, i): i for i in todo}
+        pending = set(futures)
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            for f in finished:
+                rows, refined = f.result()  # a worker's error is raised here
+                refined_rows += refined
+                if on_part is not None:
+                    on_part(futures[f], rows, False)
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return refined_rows
 
 
 def _summarize(out_dir, parts, resumed, seconds, refined_rows) -> RunSummary:

@@ -291,3 +291,42 @@ def test_guard_counts_harmful_rows_in_the_summary(tmp_path):
     np.testing.assert_array_equal(refined[harmful], plans[pick][harmful])
     with pytest.raises(ValueError, match="different run"):
         stream.run(tmp_path / "in.npz", tmp_path / "out", stream.RefineOptions(chunk_size=C))
+
+
+@pytest.mark.slow
+def test_workers_write_the_same_parts_as_one_process(tmp_path):
+    """stream.run(workers=2): two spawned one-thread workers share the parts left to do (two of
+    four are there already, from a run in this process) and write them byte for byte as this
+    process does; progress reports every part once."""
+    ds, _ = _with_bad_rows(_dataset(3 * C + 5))
+    io.write(tmp_path / "in", ds, rows_per_file=20, row_group_size=7)
+    options = stream.RefineOptions(chunk_size=C)
+    one = stream.run(tmp_path / "in", tmp_path / "one", options)
+    (tmp_path / "two").mkdir()
+    for name in (io.MANIFEST, "part-00000.parquet", "part-00002.parquet"):
+        (tmp_path / "two" / name).write_bytes((tmp_path / "one" / name).read_bytes())
+    seen = []
+    two = stream.run(
+        tmp_path / "in", tmp_path / "two", options, workers=2,
+        on_part=lambda i, rows, resumed: seen.append((i, rows, resumed)),
+    )  # fmt: skip
+    assert sorted(seen) == [(0, C, True), (1, C, False), (2, C, True), (3, 5, False)]
+    assert two.parts_resumed == 2 and two.rows == one.rows and two.status == one.status
+    assert two.bad_reasons == one.bad_reasons
+    parts = sorted((tmp_path / "one").glob("part-*.parquet"))
+    assert len(parts) == 4
+    for p in parts:
+        assert (tmp_path / "two" / p.name).read_bytes() == p.read_bytes(), p.name
+
+
+def test_workers_arguments_are_checked(tmp_path):
+    ds = _dataset(3)
+    io.write(tmp_path / "in.npz", ds)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+            stream.run(tmp_path / "in.npz", tmp_path / "out", workers=bad)
+    with pytest.raises(ValueError, match="threads must be an integer >= 1 or None"):
+        stream.run(tmp_path / "in.npz", tmp_path / "out", workers=2, worker_threads=0)
+    with pytest.raises(ValueError, match="devices"):
+        stream.run(tmp_path / "in.npz", tmp_path / "out", workers=2, devices=["a", "b"])
+    assert not (tmp_path / "out").exists()  # nothing written
