@@ -176,9 +176,13 @@ def machine() -> str:
     except OSError:
         pass
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    from eco_jax import runtime
+
+    pool = runtime.cpu_threads()
     return (
         f"{os.cpu_count()} cores, {model}, {platform.python_version()}, jax {jax.__version__}, "
-        f"device {jax.devices()[0].platform}, load average {load:.1f} at start"
+        f"device {jax.devices()[0].platform}, XLA CPU pool "
+        f"{'of the CPU count' if pool is None else pool}, load average {load:.1f} at start"
     )
 
 
@@ -201,7 +205,17 @@ def main(argv=None) -> int:
         action="store_false",
         help="skip the moving / parked rows",
     )
+    p.add_argument(
+        "--cpu-threads",
+        type=int,
+        default=None,
+        help="XLA CPU pool size of this process (eco_jax.runtime; default: XLA's own)",
+    )
     args = p.parse_args(argv)
+    if args.cpu_threads is not None:
+        from eco_jax import runtime
+
+        runtime.set_cpu_threads(args.cpu_threads)  # before the first jax computation
     if args.quick:
         args.sizes, args.ns, args.dtypes, args.scipy_plans = [1, 256], [6], ["float64"], 20
     jax.config.update("jax_enable_x64", True)
