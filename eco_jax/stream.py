@@ -299,8 +299,10 @@ def run(
     (``multiprocessing`` "spawn": none inherits this process's jax state), each refining whole
     parts with a CPU thread pool of ``worker_threads`` (``eco_jax.runtime``; one thread and one
     worker per core is the fastest on a 2-core CPU, bench/RESULTS.md) and writing them as the
-    single process would. Each worker compiles its program once. ``on_part`` is called here as
-    parts finish, in the order they finish.
+    single process would. Each worker compiles its program once (or loads it from jax's
+    persistent cache, whose settings it copies from this process). ``on_part`` is called here as
+    parts finish, in the order they finish. A script that calls this with workers > 1 needs
+    multiprocessing's ``if __name__ == "__main__":`` guard (spawn imports the main module).
 
     Args:
         source: input dataset (.npz, .parquet, or a directory of .parquet files).
@@ -394,7 +396,8 @@ def _run_workers(source, out_dir, options, n, todo, workers, threads, on_part) -
     """Parts `todo` on `workers` spawned processes; return the refined rows. The first error
     of a worker cancels the parts not yet started and is raised here."""
     import multiprocessing
-    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     config = {k: getattr(jax.config, k) for k in _WORKER_CONFIG}
     pool = ProcessPoolExecutor(
@@ -406,12 +409,19 @@ def _run_workers(source, out_dir, options, n, todo, workers, threads, on_part) -
         futures = {pool.submit(_worker_part, source, out_dir, options, n, i): i for i in todo}
         pending = set(futures)
         while pending:
-            finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for f in finished:
                 rows, refined = f.result()  # a worker's error is raised here
                 refined_rows += refined
                 if on_part is not None:
                     on_part(futures[f], rows, False)
+    except BrokenProcessPool as e:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise RuntimeError(
+            "a refine worker process died (killed, out of memory, or started from a script "
+            "without the `if __name__ == '__main__':` guard that multiprocessing's spawn needs); "
+            "the parts written so far are complete: rerun to resume"
+        ) from e
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         raise
