@@ -12,8 +12,8 @@ runs in a process of its own, because the pool is sized once, when jax's CPU bac
   ``eco-jax refine --workers 2`` does with the parts of a dataset); the row's us/plan is the
   wall time of the timed calls of both over the plans of both, the machine's throughput.
 
-Real-log plans (``refine_throughput.load_plans``), the default solver (``lm``). Columns: us per
-plan at B (median of 5 warm calls), the same on the moving plans of the batch (mean speed
+Real-log plans (``refine_throughput.load_plans``), ``--solver`` lm (default) or lbfgs. Columns:
+us per plan at B (median of 5 warm calls), the same on the moving plans of the batch (mean speed
 > 1 m/s, ``refine_throughput.moving``), the B = 1 latency of ``eco.Refiner`` (median over 3
 passes of 20 plans), CPU time over wall time of the B calls, converged fraction and the
 objective summed over the batch (equal in every row: the pool does not change the arithmetic),
@@ -38,7 +38,7 @@ SCIPY_PLANS = 100
 CONFIGS = ("xla default", "1 thread", "2 workers")
 
 
-def cell(n: int, dtype: str, b: int, barrier: str | None) -> dict:
+def cell(n: int, dtype: str, b: int, barrier: str | None, solver: str = "lm") -> dict:
     """One cell in this process (its pool is whatever the environment says)."""
     import jax
 
@@ -54,7 +54,7 @@ def cell(n: int, dtype: str, b: int, barrier: str | None) -> dict:
     p, h, m = plans.astype(dtype), hist.astype(dtype), mask
 
     def call(p, h, m):
-        out = eco.refine(p, h, m, dtype=dtype)
+        out = eco.refine(p, h, m, dtype=dtype, solver=solver)
         np.asarray(out.plan)
         return out
 
@@ -79,7 +79,7 @@ def cell(n: int, dtype: str, b: int, barrier: str | None) -> dict:
         t0 = time.perf_counter()
         call(pm, hm, mm)
         tm.append(time.perf_counter() - t0)
-    refiner = eco.Refiner(n, batch=(), dtype=dtype)
+    refiner = eco.Refiner(n, batch=(), dtype=dtype, solver=solver)
     lat = rt._latency(lambda a, b_, c: refiner(a, b_, c), p, h, m, 20)
     return {
         "us": 1e6 * float(np.median(times)) / b, "wall": wall, "calls": len(times),
@@ -89,12 +89,12 @@ def cell(n: int, dtype: str, b: int, barrier: str | None) -> dict:
     }  # fmt: skip
 
 
-def _child(n, dtype, b, threads, barrier=None):
+def _child(n, dtype, b, threads, barrier=None, solver="lm"):
     env = dict(os.environ)
     env.pop("NPROC", None)
     if threads:
         env["NPROC"] = str(threads)
-    args = [sys.executable, __file__, "--cell", str(n), dtype, str(b)]
+    args = [sys.executable, __file__, "--cell", str(n), dtype, str(b), "--solver", solver]
     if barrier:
         args += ["--barrier", barrier]
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, text=True)
@@ -107,12 +107,12 @@ def _result(proc) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def run_config(config: str, n: int, dtype: str, b: int) -> dict:
+def run_config(config: str, n: int, dtype: str, b: int, solver: str = "lm") -> dict:
     if config != "2 workers":
-        return _result(_child(n, dtype, b, 1 if config == "1 thread" else None))
+        return _result(_child(n, dtype, b, 1 if config == "1 thread" else None, solver=solver))
     with tempfile.TemporaryDirectory() as tmp:
         barrier = str(Path(tmp) / "ready")
-        procs = [_child(n, dtype, b, 1, barrier) for _ in range(2)]
+        procs = [_child(n, dtype, b, 1, barrier, solver) for _ in range(2)]
         a, c = (_result(p) for p in procs)
     wall = max(a["wall"], c["wall"])  # both timed sections, started together
     return {
@@ -146,17 +146,18 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="CI smoke: 1 round, N = 6, f64, B 1024")
     p.add_argument("--cell", nargs=3, metavar=("N", "DTYPE", "B"), help=argparse.SUPPRESS)
     p.add_argument("--barrier", help=argparse.SUPPRESS)
+    p.add_argument("--solver", default="lm", help="refine backend: lm (default) or lbfgs")
     args = p.parse_args()
     if args.cell:  # a child: one cell, as JSON on the last line
         n, dtype, b = int(args.cell[0]), args.cell[1], int(args.cell[2])
-        print(json.dumps(cell(n, dtype, b, args.barrier)))
+        print(json.dumps(cell(n, dtype, b, args.barrier, args.solver)))
         return 0
     if args.quick:
         args.rounds, args.ns, args.dtypes, args.b = 1, [6], ["float64"], 1024
     sys.path.insert(0, str(HERE))
     from refine_throughput import machine
 
-    print(f"# XLA CPU thread pool, solver lm, B = {args.b}: {machine()}")
+    print(f"# XLA CPU thread pool, solver {args.solver}, B = {args.b}: {machine()}")
     print(
         f"| round | N | dtype | pool | us/plan B = {args.b} | ratio | us/plan moving | ratio "
         "moving | B = 1 Refiner ms | CPU / wall | converged | objective sum |"
@@ -169,7 +170,7 @@ def main() -> int:
             for r in range(args.rounds):
                 order = CONFIGS if r % 2 == 0 else CONFIGS[::-1]
                 for config in order:
-                    c = run_config(config, n, dtype, args.b)
+                    c = run_config(config, n, dtype, args.b, args.solver)
                     mv = "-" if c["us_moving"] is None else f"{c['us_moving']:.2f}"
                     rmv = "-" if c["us_moving"] is None else f"{1e3 * ms_mv / c['us_moving']:.0f}"
                     lat = "-" if c["lat"] is None else f"{c['lat']:.3f}"

@@ -11,7 +11,11 @@ drive calls interleaved step by step (rotating order) so load drifts hit all thr
 Columns: wall time of one ``drive`` call seen by the runtime (p50, p99) for the driver directly,
 through the dry-run proxy (the gRPC hop: two more (de)serialisations and a second loopback
 call) and through the refining proxy (the hop plus ECO on every trajectory); the overhead rows
-are the paired per-step differences to the direct call.
+are the paired per-step differences to the direct call. The driver's own ``drive`` method varies
+from call to call (Python building 31 poses: 2.9 ms p50, 5 ms p99 here), and a paired
+difference of two calls carries that variation twice; the "less the driver's time" rows subtract
+the time the driver itself spent in ``drive`` on each call (measured inside the driver process),
+so they read the proxy's own cost. The goal is judged on the plain paired rows.
 """
 
 import argparse
@@ -19,6 +23,7 @@ import datetime
 import multiprocessing as mp
 import os
 import platform
+import queue
 import subprocess
 import sys
 import time
@@ -46,7 +51,7 @@ def _arc(t: np.ndarray) -> np.ndarray:
     return np.stack([v / w * np.sin(w * t), v / w * (1 - np.cos(w * t)), w * t], -1)
 
 
-def _driver_process(samples: int, ports, stop) -> None:
+def _driver_process(samples: int, ports, stop, drive_ms) -> None:
     from carla_driver_interface.driver import BaseDriver, DriveResult
     from carla_driver_interface.geometry import Pose, Trajectory
     from carla_driver_interface.server import serving
@@ -68,6 +73,13 @@ def _driver_process(samples: int, ports, stop) -> None:
             return plan
 
         def drive(self, ctx):
+            t0 = time.perf_counter()
+            result = self._drive(ctx)
+            ms = (time.perf_counter() - t0) * 1e3
+            drive_ms.put((ctx.session.uuid, ctx.time_now_us, ms))
+            return result
+
+        def _drive(self, ctx):
             s = ctx.session
             pose = s.latest_pose() or Pose.identity()
             rng = np.random.default_rng([s.seed, s.drive_count])
@@ -101,8 +113,8 @@ def _run(calls: int, samples: int):
     from carla_driver_interface.protocol import EgodriverServiceStub, channel_options, egodriver_pb2
 
     ctx = mp.get_context("spawn")  # no fork of grpc or jax state
-    stop, ports = ctx.Event(), ctx.Queue()
-    driver = ctx.Process(target=_driver_process, args=(samples, ports, stop), daemon=True)
+    stop, ports, drive_ms = ctx.Event(), ctx.Queue(), ctx.Queue()
+    driver = ctx.Process(target=_driver_process, args=(samples, ports, stop, drive_ms), daemon=True)
     driver.start()
     driver_port = ports.get(timeout=120)
     proxies = ctx.Process(target=_proxy_process, args=(driver_port, ports, stop), daemon=True)
@@ -145,7 +157,16 @@ def _run(calls: int, samples: int):
         stop.set()
         proxies.join(10)
         driver.join(10)
-    return {name: np.array(ts) for name, ts in times.items()}, warm, refined
+    own = {}
+    while True:  # the driver's drive() times, by (session, time)
+        try:
+            uuid, now, ms = drive_ms.get(timeout=2)
+        except queue.Empty:
+            break
+        own[uuid, now] = ms
+    steps = [k * STEP_US for k in range(warmup, warmup + calls)]
+    drv = {name: np.array([own.get((name, t), np.nan) for t in steps]) for name in paths}
+    return {name: np.array(ts) for name, ts in times.items()}, drv, warm, refined
 
 
 def main() -> None:
@@ -156,7 +177,7 @@ def main() -> None:
     args = parser.parse_args()
     calls = 60 if args.quick else args.calls
     load0 = os.getloadavg()[0]
-    times, warm, refined = _run(calls, args.samples)
+    times, drv, warm, refined = _run(calls, args.samples)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     import grpc
     import jax
@@ -181,6 +202,17 @@ def main() -> None:
             f"| overhead, {name} - direct (paired) | {len(d)} | {np.percentile(d, 50):.2f} | "
             f"{np.percentile(d, 99):.2f} |"
         )
+    for name in ("dry-run proxy", "ECO proxy"):
+        d = (times[name] - drv[name]) - (times["direct"] - drv["direct"])
+        print(
+            f"| overhead less the driver's drive() time, {name} | {np.isfinite(d).sum()} | "
+            f"{np.nanpercentile(d, 50):.2f} | {np.nanpercentile(d, 99):.2f} |"
+        )
+    own = np.concatenate(list(drv.values()))
+    print(
+        f"# the driver's own drive(): p50 {np.nanpercentile(own, 50):.2f} ms, p99 "
+        f"{np.nanpercentile(own, 99):.2f} ms"
+    )
     p99 = np.percentile(times["ECO proxy"] - times["direct"], 99)
     verdict = "met" if p99 <= GOAL_P99_MS else "NOT met"
     print(f"# goal p99 overhead <= {GOAL_P99_MS:.0f} ms on 2 cores: {verdict} ({p99:.2f} ms)")
