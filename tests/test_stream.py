@@ -191,6 +191,15 @@ def test_cli_resume_after_sigkill_is_identical(tmp_path):
     assert full.returncode == 0
     parts = sorted((tmp_path / "full").glob("part-*.parquet"))
     assert len(parts) == 30
+    # --workers 2: the same files, byte for byte
+    two = subprocess.run(
+        _cli(tmp_path / "in", tmp_path / "two", *cmd, "--workers", 2),
+        env=env, timeout=300, capture_output=True, text=True,
+    )  # fmt: skip
+    assert two.returncode == 0, two.stderr[-2000:]
+    assert "workers              2 processes, CPU pool 1 thread each" in two.stdout
+    for p in parts:
+        assert (tmp_path / "two" / p.name).read_bytes() == p.read_bytes(), p.name
     # kill -9 after the second part lands, then restart the same command
     proc = subprocess.Popen(_cli(tmp_path / "in", tmp_path / "cut", *cmd), env=env)
     deadline = time.monotonic() + 240
