@@ -90,10 +90,9 @@ def cell(n: int, dtype: str, b: int, barrier: str | None, solver: str = "lm") ->
 
 
 def _child(n, dtype, b, threads, barrier=None, solver="lm"):
-    env = dict(os.environ)
-    env.pop("NPROC", None)
-    if threads:
-        env["NPROC"] = str(threads)
+    from eco_jax import runtime
+
+    env = runtime.worker_env(threads)
     args = [sys.executable, __file__, "--cell", str(n), dtype, str(b), "--solver", solver]
     if barrier:
         args += ["--barrier", barrier]

@@ -44,7 +44,8 @@ def cpu_threads() -> int | None:
     return int(value)
 
 
-def _check(threads) -> int | None:
+def check_threads(threads) -> int | None:
+    """Validate a pool size: None (XLA's choice) or an integer >= 1; raise ValueError else."""
     if threads is None:
         return None
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -68,7 +69,7 @@ def set_cpu_threads(threads: int | None, *, strict: bool = True) -> bool:
         RuntimeError: (strict) jax's backend has already started, so its pool is fixed; set
             ``NPROC`` in the environment before Python starts instead.
     """
-    threads = _check(threads)
+    threads = check_threads(threads)
     if cpu_threads() == threads:
         return True
     if backend_started():
@@ -93,7 +94,7 @@ def worker_env(threads: int | None = 1, base: dict | None = None) -> dict:
         threads: pool size >= 1, or None (XLA's choice: ``NPROC`` removed).
         base: the environment to start from (default ``os.environ``).
     """
-    threads = _check(threads)
+    threads = check_threads(threads)
     env = dict(os.environ if base is None else base)
     env.pop(ENV, None)
     if threads is not None:

@@ -324,7 +324,7 @@ def run(
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     if workers > 1 and devices is not None and len(devices) > 1:
         raise ValueError("devices (sharding) needs workers=1; each worker uses one device")
-    runtime.worker_env(worker_threads)  # validates worker_threads
+    runtime.check_threads(worker_threads)
     t0 = time.perf_counter()
     src, parts, n = open_parts(source, options)
     c = options.chunk_size
@@ -336,7 +336,8 @@ def run(
     for i in range(parts):
         if i in done:
             if on_part is not None:
-                on_part(i, min((i + 1) * c, src.num_rows) - i * c, True)
+                start, stop = _part_bounds(i, c, src.num_rows)
+                on_part(i, stop - start, True)
         else:
             todo.append(i)
     if workers > 1 and len(todo) > 1:
@@ -357,10 +358,14 @@ def run(
     return summary
 
 
+def _part_bounds(i: int, c: int, rows: int) -> tuple[int, int]:
+    """Input rows [start, stop) of part `i` (chunk size `c`, `rows` input rows)."""
+    return i * c, min((i + 1) * c, rows)
+
+
 def _refine_part(src, out_dir, options, n, i, devices=None) -> tuple[int, int]:
     """Refine part `i` and write it; return (its rows, its refined rows)."""
-    c = options.chunk_size
-    start, stop = i * c, min((i + 1) * c, src.num_rows)
+    start, stop = _part_bounds(i, options.chunk_size, src.num_rows)
     table = src.read_rows(start, stop)
     ds = io.table_to_dataset(table, default_dt=options.dt)
     cols = refine_rows(ds, options, n=n, devices=devices)
@@ -416,16 +421,13 @@ def _run_workers(source, out_dir, options, n, todo, workers, threads, on_part) -
                 if on_part is not None:
                     on_part(futures[f], rows, False)
     except BrokenProcessPool as e:
-        pool.shutdown(wait=True, cancel_futures=True)
         raise RuntimeError(
             "a refine worker process died (killed, out of memory, or started from a script "
             "without the `if __name__ == '__main__':` guard that multiprocessing's spawn needs); "
             "the parts written so far are complete: rerun to resume"
         ) from e
-    except BaseException:
+    finally:  # after an error: the parts not yet started are dropped
         pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
     return refined_rows
 
 
