@@ -284,6 +284,9 @@ class Echo(grpc.GenericRpcHandler):
         context.abort(getattr(grpc.StatusCode, request.decode()), f"failed as asked: {request}")
 
 
+GRPC_TIMEOUT_ROUNDING_S = 1e-3  # allowance per hop for gRPC rounding a timeout up (see below)
+
+
 @pytest.fixture(scope="module")
 def echo_proxy():
     server = grpc.server(futures.ThreadPoolExecutor(4), handlers=[Echo()])
@@ -305,7 +308,10 @@ def test_unknown_methods_forwarded_with_metadata_deadline_and_status(echo_proxy)
     assert dict(call.initial_metadata())["up-initial"] == "hello"
     trailing = dict(call.trailing_metadata())
     assert trailing["up-key"] == "v1" and trailing["up-bin"] == b"\x00\xff"
-    assert 3.0 < float(trailing["up-remaining"]) <= 5.0  # the deadline travelled upstream
+    # the deadline travelled upstream. gRPC core says its timeout encoding "may round up"
+    # (timeout_encoding.h), on each of the two hops, so the driver can see a little more than
+    # the 5 s: 5.001 s once, in a fresh-venv run of the suite; 1 ms a hop is allowed
+    assert 3.0 < float(trailing["up-remaining"]) <= 5.0 + 2 * GRPC_TIMEOUT_ROUNDING_S
     stream = echo_proxy.stream_stream("/echo.Echo/stream")
     assert list(stream(iter([b"ab", b"cd"]), timeout=5.0)) == [b"ab", b"ba", b"cd", b"dc"]
     fail = echo_proxy.unary_unary("/echo.Echo/fail")
