@@ -15,8 +15,10 @@ Notation
                               steps only)
     step: (H + lam diag(H) + lam eps I) d = -g      Marquardt's scaled damping, Cholesky solve
     gain ratio rho = (f(x) - f(x + d)) / (-(g.d + d.H.d / 2))
-    accept when rho > ``accept`` (then lam *= max(1/3, 1 - (2 rho - 1)^3), nu = 2),
-    else reject (lam *= nu, nu *= 2): Nielsen's update (Madsen, Nielsen & Tingleff 2004, Sec. 3.2)
+    accept when rho > ``accept`` (then lam *= max(s, 1 - (2 rho - 1)^3), nu = nu0), else reject
+               (lam *= nu, nu *= 2): Nielsen's update (Madsen, Nielsen & Tingleff 2004, Sec. 3.2)
+               with s = ``damping_shrink`` and nu0 = ``damping_grow`` (theirs: 1/3 and 2;
+               ``damping_update``)
     converged: ||g||_2 <= tol (1 + f)   (tol defaults: 1e-8 float64, 1e-4 float32; f is in the
                objective's units, so the test is absolute near f = 0 and relative for large f),
                or at working precision: pred <= 16 eps (1 + f) for a step with lam <= 1 (the
@@ -75,6 +77,16 @@ class GaussNewtonConfig:
             with 1e-3 every plan needed at least 4 iterations (each step only removed a factor
             ~lam of the gradient). Mean iterations on 1,368 real-log plans: 7.86 -> 7.13.
         accept: minimum gain ratio rho for a step to be accepted.
+        damping_shrink: the least factor an accepted step multiplies lam by (Nielsen's
+            max(s, 1 - (2 rho - 1)^3)); damping_grow: nu after an accepted step, the factor the
+            next rejection multiplies lam by (then 2 nu, 4 nu, ...). Nielsen's 1/3 and 2 let
+            lam fall only 3x a step after a run of rejections had raised it 2^k-fold, so the
+            final Newton phase of a stiff plan crawled. On 4096 real-log plans (B = 4096,
+            ``bench/refine_throughput.load_plans``) 0.1 and 8 took mean iterations from 7.06 to
+            6.36 (N = 6, float64), 5.96 to 5.47 (float32), 7.30 to 6.61 (N = 8, float64; 0.9998
+            -> 1.0 converged) and 6.28 to 5.80, with no objective worse by 1e-6 relative in
+            float64. A floor on lam after a rejection (1e-3) saved more at N = 6 but stalled six
+            N = 8 plans at the iteration cap.
         loop: "while" (stop when converged, or at `maxiter`) or "scan" (exactly `maxiter`
             iterations; converged members are frozen).
         hessian: "hybrid" (default): Gauss-Newton 2 J^T J, plus the turn penalty's curvature
@@ -95,10 +107,32 @@ class GaussNewtonConfig:
     tol: float | None = None
     damping: float = 1e-6
     accept: float = 1e-4
+    damping_shrink: float = 0.1
+    damping_grow: float = 8.0
     loop: str = "while"
     hessian: str = "hybrid"
     multistart: bool = True
     implicit_diff: bool = True
+
+
+def damping_update(lam, nu, rho, accept, by_grad, config: GaussNewtonConfig):
+    """Nielsen's damping update with ``config``'s constants, for both LM backends.
+
+    Args:
+        lam, nu: the damping and the rejection multiplier before the step (any shape).
+        rho: the gain ratio of the step; accept: whether it was taken; by_grad: taken on the
+            gradient at working precision (then lam falls by 1/3).
+        config: ``damping_shrink`` and ``damping_grow``.
+
+    Returns:
+        (lam, nu) after the step, lam clipped to [eps, 1 / eps] of its dtype.
+    """
+    eps = jnp.finfo(lam.dtype).eps
+    least = config.damping_shrink
+    shrink = jnp.where(by_grad, 1.0 / 3.0, jnp.maximum(least, 1.0 - (2.0 * rho - 1.0) ** 3))
+    damping = jnp.where(accept, lam * shrink, lam * nu)
+    nu = jnp.where(accept, jnp.asarray(config.damping_grow, nu.dtype), 2.0 * nu)
+    return jnp.clip(damping, eps, 1.0 / eps), nu
 
 
 class GaussNewtonState(NamedTuple):
@@ -320,10 +354,7 @@ def update(
     grad_down = jnp.linalg.norm(grad_t) < jnp.linalg.norm(state.grad)
     by_grad = flat & grad_down & (actual >= -noise)
     accept = ((ok & (rho > config.accept)) | by_grad) & ~state.converged
-    shrink = jnp.where(by_grad, 1.0 / 3.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3))
-    damping = jnp.where(accept, state.damping * shrink, state.damping * state.nu)
-    damping = jnp.clip(damping, eps, 1.0 / eps)
-    nu = jnp.where(accept, 2.0, 2.0 * state.nu)
+    damping, nu = damping_update(state.damping, state.nu, rho, accept, by_grad, config)
     frozen = state.converged
     exact = state.exact
     if config.hessian == "hybrid":  # Newton after a well-modelled step, Gauss-Newton after a miss

@@ -60,7 +60,7 @@ from .. import cost
 from .._types import Array, Bool, Float, Int
 from ..boundary import Problem, apply_pins
 from ._result import SolverResult, default_tol
-from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, start_score
+from .gauss_newton import HYBRID_RHO, GaussNewtonConfig, damping_update, start_score
 from .lm_lanes_banded import BandFactor as BandFactor
 from .lm_lanes_banded import band_factor as band_factor
 from .lm_lanes_banded import band_rows as band_rows
@@ -237,10 +237,7 @@ def _iterate(x, state, lp, config, carried, turn):
     grad_down = gnorm_t < gnorm
     by_grad = flat & grad_down & (actual >= -noise)
     accept = ((ok & (rho > config.accept)) | by_grad) & ~frozen
-    shrink = jnp.where(by_grad, 1.0 / 3.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3))
-    damping = jnp.where(accept, lam * shrink, lam * state.nu)
-    damping = jnp.clip(damping, eps, 1.0 / eps)
-    nu = jnp.where(accept, 2.0, 2.0 * state.nu)
+    damping, nu = damping_update(lam, state.nu, rho, accept, by_grad, config)
 
     value = jnp.where(accept, trial.value, lin.value) + offset
     gnorm_new = jnp.where(accept, gnorm_t, gnorm)
