@@ -176,3 +176,46 @@ def test_turn_variant_exact_hessian_is_the_autodiff_hessian(x64, turn):
         np.testing.assert_allclose(f, f_ref, rtol=1e-13)
         opened += int(np.abs(h - h_gn).max() > 1e-6)
     assert turn == "none" or opened >= 5, "too few plans with an open gate to test the curvature"
+
+
+def test_damping_update_is_nielsens_rule_with_the_config_constants(x64):
+    lam = jnp.full((5,), 1e-2)
+    nu = jnp.asarray([2.0, 2.0, 16.0, 2.0, 2.0])
+    rho = jnp.asarray([0.99, 0.6, -1.0, 0.5, 0.9])
+    accept = jnp.asarray([True, True, False, True, True])
+    by_grad = jnp.asarray([False, False, False, False, True])
+    for cfg in (GaussNewtonConfig(), GaussNewtonConfig(damping_shrink=1 / 3, damping_grow=2.0)):
+        got, got_nu = gauss_newton.damping_update(lam, nu, rho, accept, by_grad, cfg)
+        r = np.asarray(rho)
+        shrink = np.maximum(cfg.damping_shrink, 1.0 - (2.0 * r - 1.0) ** 3)
+        want = np.where(np.asarray(accept), 1e-2 * shrink, 1e-2 * np.asarray(nu))
+        want[4] = 1e-2 / 3.0  # taken on the gradient at working precision
+        np.testing.assert_allclose(got, want, rtol=1e-15)
+        np.testing.assert_array_equal(
+            got_nu, [cfg.damping_grow] * 2 + [32.0] + [cfg.damping_grow] * 2
+        )
+    # a very good step lowers lam by the least shrink, a run of rejections raises it geometrically
+    lo, _ = gauss_newton.damping_update(
+        lam, nu, jnp.ones(5), jnp.ones(5, bool), jnp.zeros(5, bool), GaussNewtonConfig()
+    )
+    np.testing.assert_allclose(lo, 1e-3, rtol=1e-15)
+    eps = np.finfo(np.float64).eps
+    hi, _ = gauss_newton.damping_update(
+        jnp.full((5,), 1e20), nu, rho, ~accept, by_grad, GaussNewtonConfig()
+    )
+    np.testing.assert_array_equal(hi, 1.0 / eps)  # clipped
+
+
+def test_tuned_damping_saves_iterations_on_real_logs_at_the_same_objectives(x64):
+    """0.1 / 8 against Nielsen's 1/3 / 2 (``GaussNewtonConfig.damping_shrink``): fewer LM
+    iterations on real-log plans, every plan converged, the objectives the same."""
+    plans, hist, mask, _ = helpers.real_plans(n=6, stride=0.5, limit=512, seed=3, pattern="*.npz")
+    new = eco.refine(plans, hist, mask, solver=GaussNewtonConfig())
+    old = eco.refine(
+        plans, hist, mask, solver=GaussNewtonConfig(damping_shrink=1 / 3, damping_grow=2.0)
+    )
+    assert np.all(new.converged) and np.all(old.converged)
+    rel = (new.objective - old.objective) / (1.0 + np.abs(old.objective))
+    assert np.mean(rel <= 1e-6) >= 0.995 and rel.max() <= 1e-3, np.sort(rel)[-5:]
+    it_new, it_old = new.iterations.mean(), old.iterations.mean()
+    assert it_new <= 0.95 * it_old, (it_new, it_old, len(plans))
