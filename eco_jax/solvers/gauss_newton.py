@@ -85,8 +85,10 @@ class GaussNewtonConfig:
             ``bench/refine_throughput.load_plans``) 0.1 and 8 took mean iterations from 7.06 to
             6.36 (N = 6, float64), 5.96 to 5.47 (float32), 7.30 to 6.61 (N = 8, float64; 0.9998
             -> 1.0 converged) and 6.28 to 5.80, with no objective worse by 1e-6 relative in
-            float64. A floor on lam after a rejection (1e-3) saved more at N = 6 but stalled six
-            N = 8 plans at the iteration cap.
+            float64. Over 12,800 plans a length (three 4096-plan sets and one of 512) the plans
+            left at the iteration cap were 4 (N = 6) and 3 (N = 8) against Nielsen's 2 and 6.
+            A floor on lam after a rejection (1e-3) saved more at N = 6 but stalled six N = 8
+            plans at the cap (``bench/damping.py`` runs both side by side). nu starts at 2.
         loop: "while" (stop when converged, or at `maxiter`) or "scan" (exactly `maxiter`
             iterations; converged members are frozen).
         hessian: "hybrid" (default): Gauss-Newton 2 J^T J, plus the turn penalty's curvature
