@@ -1,15 +1,17 @@
-"""LM damping constants: the default (``GaussNewtonConfig.damping_shrink`` 0.1, ``damping_grow``
-8) against Nielsen's 1/3 and 2, side by side in one process (bench/RESULTS.md, issue 18).
+"""LM step control: the default (``GaussNewtonConfig.damping_shrink`` 0.1, ``damping_grow`` 8,
+``hybrid_rho`` 0.999) against the same damping with the old Newton switch (0.75), and against
+Nielsen's 1/3 and 2 with 0.75 (the constants before), side by side in one process
+(bench/RESULTS.md, issue 18).
 
 Run ``python bench/damping.py`` (``--b 4096 --ns 6 8 --dtypes float64 float32 --rounds 3``;
 ``--quick``: B = 512, N = 6, float64, one round, the CI smoke). One process on one XLA thread
-(``eco_jax.runtime.set_cpu_threads(1)``, the fastest pool on 2 cores); both configurations are
+(``eco_jax.runtime.set_cpu_threads(1)``, the fastest pool on 2 cores); every configuration is
 compiled first, then timed in alternating order (each round reverses it), so a drift in the
-machine's load reaches both alike. Real-log plans (``refine_throughput.load_plans``, seed 1, the
+machine's load reaches all alike. Real-log plans (``refine_throughput.load_plans``, seed 1, the
 plans of ``bench/cpu_threads.py``). Columns: mean / 90th percentile / largest LM iteration count,
-converged fraction, the plans whose objective differs from the other configuration's by more
-than 1e-6 relative (worse / better), us per plan (median of the warm calls of every round) and
-the ratio Nielsen / default.
+converged fraction, the plans whose objective differs from the default's by more than 1e-6
+relative (worse / better), us per plan (median of the warm calls of every round) and its ratio
+to the default's.
 """
 
 import argparse
@@ -19,8 +21,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 CONFIGS = {
-    "default (0.1, 8)": {},
-    "Nielsen (1/3, 2)": {"damping_shrink": 1 / 3, "damping_grow": 2.0},
+    "default (0.1, 8, 0.999)": {},
+    "(0.1, 8, 0.75)": {"hybrid_rho": 0.75},
+    "Nielsen (1/3, 2, 0.75)": {"damping_shrink": 1 / 3, "damping_grow": 2.0, "hybrid_rho": 0.75},
 }
 
 
@@ -49,10 +52,10 @@ def main(argv=None) -> int:
     import eco_jax as eco
     from eco_jax.solvers import GaussNewtonConfig
 
-    print(f"# LM damping constants, B = {args.b}: {rt.machine()}")
+    print(f"# LM step control, B = {args.b}: {rt.machine()}")
     print(
-        "| N | dtype | damping (least shrink, nu after a step) | mean it | p90 | max | converged "
-        "| worse / better by 1e-6 | us/plan | Nielsen / default |"
+        "| N | dtype | least shrink, nu after a step, Newton above rho | mean it | p90 | max "
+        "| converged | worse / better than default by 1e-6 | us/plan | / default |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for n in args.ns:
@@ -76,17 +79,16 @@ def main(argv=None) -> int:
                         call(cfgs[k])
                         times[k].append(time.perf_counter() - t0)
             us = {k: 1e6 * float(np.median(v)) / args.b for k, v in times.items()}
-            (a, ra), (b, rb) = res.items()
-            for k, out, other in ((a, ra, rb), (b, rb, ra)):
+            first = next(iter(res))
+            ref = np.asarray(res[first].objective, np.float64)
+            for k, out in res.items():
                 obj = np.asarray(out.objective, np.float64)
-                ref = np.asarray(other.objective, np.float64)
                 rel = (obj - ref) / (1.0 + np.abs(ref))
                 it = np.asarray(out.iterations)
-                ratio = f"{us[b] / us[a]:.2f}" if k == a else ""
                 print(
                     f"| {n} | {dtype} | {k} | {it.mean():.2f} | {np.percentile(it, 90):.0f} | "
                     f"{it.max()} | {np.mean(out.converged):.4f} | {np.sum(rel > 1e-6)} / "
-                    f"{np.sum(rel < -1e-6)} | {us[k]:.2f} | {ratio} |",
+                    f"{np.sum(rel < -1e-6)} | {us[k]:.2f} | {us[k] / us[first]:.2f} |",
                     flush=True,
                 )
     return 0

@@ -60,7 +60,7 @@ from ..trajectory import triple_mask, wrap
 from ._result import SolverResult, default_tol
 
 HESSIANS = ("gauss_newton", "exact", "hybrid")
-HYBRID_RHO = 0.75  # hessian="hybrid": an accepted step with a gain ratio above this -> Newton
+HYBRID_RHO = 0.999  # hessian="hybrid": the default of GaussNewtonConfig.hybrid_rho
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,13 +92,20 @@ class GaussNewtonConfig:
         loop: "while" (stop when converged, or at `maxiter`) or "scan" (exactly `maxiter`
             iterations; converged members are frozen).
         hessian: "hybrid" (default): Gauss-Newton 2 J^T J, plus the turn penalty's curvature
-            (Newton) for the step after an accepted step with gain ratio > ``HYBRID_RHO``, back
+            (Newton) for the step after an accepted step with gain ratio > ``hybrid_rho``, back
             to Gauss-Newton after a rejected one. Stiff turns (all turn residuals active) make
             Gauss-Newton converge linearly (||g|| halving per step for 20+ iterations); Newton
             ends that phase. On 1,368 real-log plans, mean / max iterations 7.13 / 46
             ("gauss_newton") -> 6.36 / 35 ("hybrid"), same objectives (99.93 % at or below
             scipy L-BFGS-B). "gauss_newton" or "exact" (Newton throughout: median 15
             iterations, its Hessian is indefinite far from the optimum) on request.
+        hybrid_rho: the gain ratio above which an accepted step switches ``hessian="hybrid"`` to
+            Newton (``HYBRID_RHO``). 0.75 before; Newton pays only in the final phase, where the
+            Gauss-Newton model is nearly exact. With 0.1 / 8 damping, mean iterations over 12,800
+            real-log plans a length: 6.34 -> 5.92 (N = 6, float64), 6.65 -> 6.06 (N = 8), 5.44
+            -> 5.06 and 5.82 -> 5.31 in float32 (0.99: 5.99 and 6.17; never Newton: 7.47 at
+            N = 6). Plans at the iteration cap 4 -> 1 (N = 6), 3 -> 6 (N = 8); 4 N = 8 plans end
+            worse by up to 2.8e-3 relative, 1 better.
         multistart: also start from ``relaxed_start`` and keep the lower objective (``solve``
             runs the whole problem from both starts; the batch lanes ``lm_lanes.solve_batch``
             solve the headings apart and run only those from both starts).
@@ -111,6 +118,7 @@ class GaussNewtonConfig:
     accept: float = 1e-4
     damping_shrink: float = 0.1
     damping_grow: float = 8.0
+    hybrid_rho: float = HYBRID_RHO
     loop: str = "while"
     hessian: str = "hybrid"
     multistart: bool = True
@@ -360,7 +368,9 @@ def update(
     frozen = state.converged
     exact = state.exact
     if config.hessian == "hybrid":  # Newton after a well-modelled step, Gauss-Newton after a miss
-        switched = jnp.where(accept & (rho > HYBRID_RHO), True, jnp.where(accept, exact, False))
+        switched = jnp.where(
+            accept & (rho > config.hybrid_rho), True, jnp.where(accept, exact, False)
+        )
         exact = jnp.where(frozen, exact, switched)
 
     def pick(new, old):
