@@ -58,11 +58,11 @@ def main(argv=None) -> int:
         "| converged | worse / better than default by 1e-6 | us/plan | / default |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
+    cfgs = {k: GaussNewtonConfig(**v) for k, v in CONFIGS.items()}
     for n in args.ns:
         plans, hist, mask = rt.load_plans(n, args.b, seed=1)
         for dtype in args.dtypes:
             p_, h_ = plans.astype(dtype), hist.astype(dtype)
-            cfgs = {k: GaussNewtonConfig(**v) for k, v in CONFIGS.items()}
 
             def call(cfg, p_=p_, h_=h_, dtype=dtype):
                 out = eco.refine(p_, h_, mask, dtype=dtype, solver=cfg)

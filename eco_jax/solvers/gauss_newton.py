@@ -145,6 +145,15 @@ def damping_update(lam, nu, rho, accept, by_grad, config: GaussNewtonConfig):
     return jnp.clip(damping, eps, 1.0 / eps), nu
 
 
+def newton_next(exact, rho, accept, config: GaussNewtonConfig):
+    """``hessian="hybrid"``: whether the next step uses the exact Hessian, for both LM backends.
+
+    Newton after an accepted step with gain ratio above ``config.hybrid_rho``, Gauss-Newton after
+    a rejected one, unchanged after any other accepted step (any shape).
+    """
+    return jnp.where(accept & (rho > config.hybrid_rho), True, jnp.where(accept, exact, False))
+
+
 class GaussNewtonState(NamedTuple):
     """Iteration state of one plan (same structure and dtypes after ``init`` and ``update``)."""
 
@@ -368,10 +377,7 @@ def update(
     frozen = state.converged
     exact = state.exact
     if config.hessian == "hybrid":  # Newton after a well-modelled step, Gauss-Newton after a miss
-        switched = jnp.where(
-            accept & (rho > config.hybrid_rho), True, jnp.where(accept, exact, False)
-        )
-        exact = jnp.where(frozen, exact, switched)
+        exact = jnp.where(frozen, exact, newton_next(exact, rho, accept, config))
 
     def pick(new, old):
         return jnp.where(accept, new, old)

@@ -60,7 +60,7 @@ from .. import cost
 from .._types import Array, Bool, Float, Int
 from ..boundary import Problem, apply_pins
 from ._result import SolverResult, default_tol
-from .gauss_newton import GaussNewtonConfig, damping_update, start_score
+from .gauss_newton import GaussNewtonConfig, damping_update, newton_next, start_score
 from .lm_lanes_banded import BandFactor as BandFactor
 from .lm_lanes_banded import band_factor as band_factor
 from .lm_lanes_banded import band_rows as band_rows
@@ -244,10 +244,7 @@ def _iterate(x, state, lp, config, carried, turn):
     converged = frozen | (gnorm_new <= tol * (1.0 + value)) | (flat & ~grad_down)
     exact = state.exact
     if config.hessian == "hybrid":  # Newton after a well-modelled step, Gauss-Newton after a miss
-        switched = jnp.where(
-            accept & (rho > config.hybrid_rho), True, jnp.where(accept, exact, False)
-        )
-        exact = jnp.where(frozen, exact, switched)
+        exact = jnp.where(frozen, exact, newton_next(exact, rho, accept, config))
     new = LaneState(
         damping=jnp.where(frozen, lam, damping),
         nu=jnp.where(frozen, state.nu, nu),
