@@ -10,7 +10,10 @@ runs in a process of its own, because the pool is sized once, when jax's CPU bac
 - "1 thread": ``NPROC=1`` in the environment (``runtime.set_cpu_threads(1)``);
 - "2 workers": two "1 thread" processes refining their own B plans at the same time (what
   ``eco-jax refine --workers 2`` does with the parts of a dataset); the row's us/plan is the
-  wall time of the timed calls of both over the plans of both, the machine's throughput.
+  wall time of the timed calls of both over the plans of both, the machine's throughput;
+- "1 thread, loop kernels": "1 thread" with ECO's small while-loops compiled as one kernel each
+  (``runtime.set_small_loop_bytes(runtime.SMALL_LOOP_BYTES)``, what the ``eco-jax`` commands
+  do); the other rows run with XLA's default threshold, whatever ``XLA_FLAGS`` says.
 
 Real-log plans (``refine_throughput.load_plans``), ``--solver`` lm (default) or lbfgs. Columns:
 us per plan at B (median of 5 warm calls), the same on the moving plans of the batch (mean speed
@@ -35,7 +38,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SCIPY_PLANS = 100
-CONFIGS = ("xla default", "1 thread", "2 workers")
+CONFIGS = ("xla default", "1 thread", "2 workers", "1 thread, loop kernels")
 
 
 def cell(n: int, dtype: str, b: int, barrier: str | None, solver: str = "lm") -> dict:
@@ -89,10 +92,12 @@ def cell(n: int, dtype: str, b: int, barrier: str | None, solver: str = "lm") ->
     }  # fmt: skip
 
 
-def _child(n, dtype, b, threads, barrier=None, solver="lm"):
+def _child(n, dtype, b, threads, barrier=None, solver="lm", loops=False):
     from eco_jax import runtime
 
     env = runtime.worker_env(threads)
+    nbytes = runtime.SMALL_LOOP_BYTES if loops else None
+    env[runtime.FLAGS_ENV] = runtime.loop_flags(nbytes, env.get(runtime.FLAGS_ENV, ""))
     args = [sys.executable, __file__, "--cell", str(n), dtype, str(b), "--solver", solver]
     if barrier:
         args += ["--barrier", barrier]
@@ -108,7 +113,9 @@ def _result(proc) -> dict:
 
 def run_config(config: str, n: int, dtype: str, b: int, solver: str = "lm") -> dict:
     if config != "2 workers":
-        return _result(_child(n, dtype, b, 1 if config == "1 thread" else None, solver=solver))
+        threads = None if config == "xla default" else 1
+        loops = config.endswith("loop kernels")
+        return _result(_child(n, dtype, b, threads, solver=solver, loops=loops))
     with tempfile.TemporaryDirectory() as tmp:
         barrier = str(Path(tmp) / "ready")
         procs = [_child(n, dtype, b, 1, barrier, solver) for _ in range(2)]

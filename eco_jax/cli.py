@@ -705,8 +705,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _own_process() -> None:
+    """Settings for a process that is the ``eco-jax`` program (not a Python caller's): ECO's
+    small while-loops compiled as one kernel each (``runtime.set_small_loop_bytes``; B = 1
+    refines about 1.3-1.8x faster, bench/RESULTS.md). A threshold already in ``XLA_FLAGS`` is
+    kept (``...byte_threshold=0`` turns it off)."""
+    from . import runtime
+
+    if runtime.small_loop_bytes() is None:
+        runtime.set_small_loop_bytes(runtime.SMALL_LOOP_BYTES, strict=False)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The ``eco-jax`` program (`argv` None: the process's arguments, and the process is the
+    program's); ``main([...])`` from Python runs a command in the caller's process as it is."""
     args = build_parser().parse_args(argv)
+    if argv is None:
+        _own_process()
     return args.func(args)
 
 

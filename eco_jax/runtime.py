@@ -22,11 +22,36 @@ little else than ECO may ask for one thread before it starts jax's backend:
 The setting is the process's: every jax CPU program of the process runs on that pool,
 including a policy's, so the library never sets it on its own (the ``eco-jax refine`` command
 does, for its own process and its workers).
+
+Small while-loops as one kernel (``set_small_loop_bytes``). XLA's CPU runtime runs a compiled
+program as a sequence of thunks, one per fused kernel, and a while-loop as its body's thunks
+once per trip; a loop whose bytes accessed (XLA's cost analysis) are under
+``xla_cpu_small_while_loop_byte_threshold`` (a backend option, 1024 bytes when unset) is
+instead compiled into one function and called as one kernel. ECO's loops at B = 1 (the heading
+Newton solves and the position LM queue: 2-60 KB at N = 6-12) are over that default, so a
+single-plan refine pays some 1,300 thunk launches. Raising the threshold to
+``SMALL_LOOP_BYTES`` (1 MiB) makes them kernels:
+
+    2-core Intel Xeon, one thread, float64, real-log plans, ``eco.Refiner`` at B = 1
+    (``bench/cpu_threads.py``): see bench/RESULTS.md; B = 4096 programs are unchanged (their
+    loops are larger than the threshold, bit-identical results).
+
+Like the pool, the option is read once, when jax's backend starts, through ``XLA_FLAGS``
+(``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=N``), and it applies to
+every program of the process, so the library never sets it on its own; the ``eco-jax``
+commands do, for their own processes:
+
+    runtime.set_small_loop_bytes(runtime.SMALL_LOOP_BYTES)   # before the first jax computation
 """
 
 import os
+import shlex
 
 ENV = "NPROC"  # the variable XLA's CPU client reads for its thread-pool size
+FLAGS_ENV = "XLA_FLAGS"  # XLA's flags, read when the backend starts
+EXTRA_FLAG = "--xla_backend_extra_options"  # comma-separated key=value backend options
+LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"  # XLA's name; unset: 1024 bytes
+SMALL_LOOP_BYTES = 1 << 20  # the eco-jax commands' setting (module docstring)
 
 
 def backend_started() -> bool:
@@ -100,3 +125,86 @@ def worker_env(threads: int | None = 1, base: dict | None = None) -> dict:
     if threads is not None:
         env[ENV] = str(threads)
     return env
+
+
+def _extra_options(flags: str) -> tuple[list[str], dict[str, str]]:
+    """Split an XLA_FLAGS string into its other flags and its backend extra options."""
+    rest, extra = [], {}
+    for flag in shlex.split(flags):
+        name, sep, value = flag.partition("=")
+        if name == EXTRA_FLAG and sep:
+            for entry in value.split(","):
+                key, _, val = entry.partition("=")
+                if key:
+                    extra[key] = val
+        else:
+            rest.append(flag)
+    return rest, extra
+
+
+def small_loop_bytes(flags: str | None = None) -> int | None:
+    """The small-loop threshold `flags` (default: this process's ``XLA_FLAGS``) asks for, or
+    None when it does not set one (XLA's default, 1024 bytes)."""
+    _, extra = _extra_options(os.environ.get(FLAGS_ENV, "") if flags is None else flags)
+    value = extra.get(LOOP_OPTION, "").strip()
+    return int(value) if value.isdigit() else None
+
+
+def check_loop_bytes(nbytes) -> int | None:
+    """Validate a small-loop threshold: None (XLA's default) or an integer >= 0."""
+    if nbytes is None:
+        return None
+    if isinstance(nbytes, bool) or not isinstance(nbytes, int) or nbytes < 0:
+        raise ValueError(f"nbytes must be an integer >= 0 or None, got {nbytes!r}")
+    return nbytes
+
+
+def loop_flags(nbytes: int | None, flags: str = "") -> str:
+    """`flags` (an ``XLA_FLAGS`` string) with the small-loop threshold set to `nbytes` (None:
+    removed); every other flag and backend option is kept."""
+    nbytes = check_loop_bytes(nbytes)
+    rest, extra = _extra_options(flags)
+    extra.pop(LOOP_OPTION, None)
+    if nbytes is not None:
+        extra[LOOP_OPTION] = str(nbytes)
+    if extra:
+        rest.append(EXTRA_FLAG + "=" + ",".join(f"{k}={v}" for k, v in extra.items()))
+    return " ".join(shlex.quote(f) for f in rest)
+
+
+def set_small_loop_bytes(nbytes: int | None, *, strict: bool = True) -> bool:
+    """Ask XLA to compile while-loops of under `nbytes` bytes accessed as one kernel each
+    (None: XLA's default), through ``XLA_FLAGS`` (module docstring).
+
+    Args:
+        nbytes: threshold in bytes >= 0 (``SMALL_LOOP_BYTES`` is the commands' choice; 0 turns
+            the hoisting off), or None.
+        strict: raise when the backend has already started with another setting; with False,
+            return False instead and change nothing.
+
+    Returns:
+        True when the process's programs will be compiled with that threshold.
+
+    Raises:
+        ValueError: `nbytes` is not None or an integer >= 0.
+        RuntimeError: (strict) jax's backend has already started, so XLA has read its flags;
+            set ``XLA_FLAGS`` in the environment before Python starts instead.
+    """
+    nbytes = check_loop_bytes(nbytes)
+    if small_loop_bytes() == nbytes:
+        return True
+    if backend_started():
+        if strict:
+            raise RuntimeError(
+                f"set_small_loop_bytes({nbytes}): jax's CPU backend has already started in "
+                f"this process, with {FLAGS_ENV}={os.environ.get(FLAGS_ENV)!r}; call it before "
+                f"the first jax computation, or start Python with {FLAGS_ENV}="
+                f"{loop_flags(nbytes)!r} in the environment"
+            )
+        return False
+    flags = loop_flags(nbytes, os.environ.get(FLAGS_ENV, ""))
+    if flags:
+        os.environ[FLAGS_ENV] = flags
+    else:
+        os.environ.pop(FLAGS_ENV, None)
+    return True

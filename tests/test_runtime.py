@@ -80,3 +80,103 @@ def test_pool_size_takes_effect_in_a_fresh_process():
         out[n] = json.loads(res.stdout.strip().splitlines()[-1])
         assert out[n]["asked"] == n and out[n]["started"]
     assert out[4]["threads"] - out[1]["threads"] >= 3, out
+
+
+# --- small while-loops as one kernel (runtime.set_small_loop_bytes) ---
+
+
+def test_loop_flags_keep_every_other_flag_and_option():
+    flags = "--xla_cpu_use_fusion_emitters=false --xla_backend_extra_options=a=1,b=x"
+    got = runtime.loop_flags(4096, flags)
+    assert got.split()[0] == "--xla_cpu_use_fusion_emitters=false"
+    assert got.split()[1] == (f"--xla_backend_extra_options=a=1,b=x,{runtime.LOOP_OPTION}=4096")
+    assert runtime.small_loop_bytes(got) == 4096
+    assert runtime.small_loop_bytes(flags) is None and runtime.small_loop_bytes("") is None
+    assert runtime.loop_flags(None, got) == flags  # removed again, the rest as it was
+    assert runtime.loop_flags(7, runtime.loop_flags(3, "")) == runtime.loop_flags(7, "")
+    assert runtime.loop_flags(None, "") == ""
+    for bad in (-1, 1.5, True, "4096"):
+        with pytest.raises(ValueError, match="nbytes must be an integer >= 0 or None"):
+            runtime.set_small_loop_bytes(bad)
+
+
+def test_small_loops_refused_once_the_backend_runs():
+    import jax.numpy as jnp
+
+    jnp.zeros(1).block_until_ready()
+    current = runtime.small_loop_bytes()
+    other = 12345 if current != 12345 else 54321
+    before = dict(os.environ)
+    with pytest.raises(RuntimeError, match="already started"):
+        runtime.set_small_loop_bytes(other)
+    assert runtime.set_small_loop_bytes(other, strict=False) is False
+    assert runtime.set_small_loop_bytes(current) is True
+    assert dict(os.environ) == before
+
+
+_LOOP_PROBE = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np
+    from eco_jax import runtime
+    if sys.argv[1] != "unset":
+        assert runtime.set_small_loop_bytes(int(sys.argv[1]))
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import eco_jax as eco
+    from tests import helpers
+    plans, hist, mask, _ = helpers.real_plans(limit=8, seed=5)
+    r = eco.Refiner(plans.shape[1], batch=(), dtype="float64")
+    outs = [r(plans[i], hist[i], mask[i]) for i in range(len(plans))]
+    print(json.dumps({
+        "kernels": r._compiled.as_text().count("xla_cpu_small_call"),
+        "plans": [o.plan.tolist() for o in outs],
+        "objective": [float(o.objective) for o in outs],
+        "status": [int(o.status) for o in outs],
+    }))
+    """
+)
+
+
+def test_small_loop_kernels_take_effect_and_keep_the_results():
+    """With ``SMALL_LOOP_BYTES`` a single-plan refine's three while-loops (the two heading solves
+    and the position LM queue) are compiled as kernels (XLA tags them ``xla_cpu_small_call``),
+    with XLA's default none are; the refined plans agree to 1e-12 m and rad, the same status.
+    Fails if jaxlib stops reading the option, which the README's B = 1 numbers rely on."""
+    out = {}
+    for nbytes in ("unset", str(runtime.SMALL_LOOP_BYTES)):
+        env = runtime.worker_env(None)
+        env[runtime.FLAGS_ENV] = runtime.loop_flags(None, env.get(runtime.FLAGS_ENV, ""))
+        res = subprocess.run(
+            [sys.executable, "-c", _LOOP_PROBE, nbytes],
+            env=env,
+            cwd=helpers.ROOT,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        out[nbytes] = json.loads(res.stdout.strip().splitlines()[-1])
+    default, kernels = out["unset"], out[str(runtime.SMALL_LOOP_BYTES)]
+    assert default["kernels"] == 0 and kernels["kernels"] == 3
+    import numpy as np
+
+    np.testing.assert_allclose(kernels["plans"], default["plans"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(kernels["objective"], default["objective"], rtol=1e-12)
+    assert kernels["status"] == default["status"]
+
+
+def test_the_program_sets_small_loops_and_keeps_a_users_threshold():
+    probe = (
+        "import json; from eco_jax import cli, runtime; cli._own_process(); "
+        "print(json.dumps(runtime.small_loop_bytes()))"
+    )
+    for flags, want in (("", runtime.SMALL_LOOP_BYTES), (runtime.loop_flags(0, ""), 0)):
+        env = runtime.worker_env(None)
+        env[runtime.FLAGS_ENV] = flags
+        res = subprocess.run(
+            [sys.executable, "-c", probe], env=env, cwd=helpers.ROOT,
+            capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert json.loads(res.stdout.strip().splitlines()[-1]) == want
