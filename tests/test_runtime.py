@@ -141,7 +141,8 @@ _LOOP_PROBE = textwrap.dedent(
 def test_small_loop_kernels_take_effect_and_keep_the_results():
     """With ``SMALL_LOOP_BYTES`` a single-plan refine's three while-loops (the two heading solves
     and the position LM queue) are compiled as kernels (XLA tags them ``xla_cpu_small_call``),
-    with XLA's default none are; the refined plans agree to 1e-12 m and rad, the same status.
+    with XLA's default none are; the refined plans agree to 1e-12 m and rad (headings modulo
+    2 pi, as the objective sees them), the same status.
     Fails if jaxlib stops reading the option, which the README's B = 1 numbers rely on."""
     out = {}
     for nbytes in ("unset", str(runtime.SMALL_LOOP_BYTES)):
@@ -161,7 +162,10 @@ def test_small_loop_kernels_take_effect_and_keep_the_results():
     assert default["kernels"] == 0 and kernels["kernels"] == 3
     import numpy as np
 
-    np.testing.assert_allclose(kernels["plans"], default["plans"], rtol=0, atol=1e-12)
+    got, want = np.asarray(kernels["plans"]), np.asarray(default["plans"])
+    np.testing.assert_allclose(got[..., :2], want[..., :2], rtol=0, atol=1e-12)
+    turn = np.angle(np.exp(1j * (got[..., 2] - want[..., 2])))  # the objective's wrapped view
+    np.testing.assert_allclose(turn, 0.0, rtol=0, atol=1e-12)
     np.testing.assert_allclose(kernels["objective"], default["objective"], rtol=1e-12)
     assert kernels["status"] == default["status"]
 
