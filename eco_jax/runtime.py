@@ -32,9 +32,12 @@ Newton solves and the position LM queue: 2-60 KB at N = 6-12) are over that defa
 single-plan refine pays some 1,300 thunk launches. Raising the threshold to
 ``SMALL_LOOP_BYTES`` (1 MiB) makes them kernels:
 
-    2-core Intel Xeon, one thread, float64, real-log plans, ``eco.Refiner`` at B = 1
-    (``bench/cpu_threads.py``): see bench/RESULTS.md; B = 4096 programs are unchanged (their
-    loops are larger than the threshold, bit-identical results).
+    2-core Intel Xeon, one thread, real-log plans, ``eco.Refiner`` at B = 1, median call over
+    three alternating rounds (``bench/loop_kernels.py``): N = 6 float64 0.44 -> 0.29 ms,
+    float32 0.17 -> 0.09; N = 8 float64 0.53 -> 0.26, float32 0.34 -> 0.12; compile 0.5-1 s
+    less; plans equal to 4e-15 (headings modulo 2 pi). At B = 16 only the heading loops become
+    kernels (N = 8 float64 1.17 -> 0.82 ms a call, N = 6 unchanged); B = 4096 programs are the
+    same programs (their loops are over the threshold: bit-identical results).
 
 Like the pool, the option is read once, when jax's backend starts, through ``XLA_FLAGS``
 (``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=N``), and it applies to
