@@ -80,6 +80,20 @@ plans = np.asarray(emulate.emulate_batch(jax.random.key(0), np.asarray(_w.future
 plans = plans[:, 0]
 plan = plans[0, :, :2]
 """
+# a snippet that uses none of the preamble's names runs without it: it may be one that must come
+# before the process's first jax computation (``runtime.set_small_loop_bytes``)
+PREAMBLE_NAMES = ("jax", "np", "emulate", "windows_from_log", "io", "history", "history_mask")
+PREAMBLE_NAMES += ("plans", "plan", "_log", "_w")
+
+
+def snippet_program(snippet: str) -> str:
+    """The program a README snippet runs as: the preamble and the snippet, or the snippet alone
+    when its code (comments aside) names nothing the preamble defines."""
+    code = "\n".join(line.split("#", 1)[0] for line in snippet.splitlines())
+    uses = any(re.search(rf"\b{re.escape(n)}\b", code) for n in PREAMBLE_NAMES)
+    return SNIPPET_PREAMBLE + snippet if uses else snippet
+
+
 IMPORT_ALL = """\
 import importlib, json, pkgutil, eco_jax
 failed = {}
@@ -140,6 +154,17 @@ def test_readme_names_only_extras_that_exist():
 def test_every_documented_command_has_a_recipe():
     missing = documented_commands() - set(RECIPES)
     assert not missing, f"README commands with no recipe in this test: {sorted(missing)}"
+
+
+def test_a_process_start_snippet_runs_without_the_preamble():
+    """The README's ``set_small_loop_bytes`` lines must come before any jax computation, so they
+    run alone; a snippet that uses the preamble's plans keeps it."""
+    snippets = re.findall(r"```python\n(.*?)```", README, re.S)
+    start = [s for s in snippets if "set_small_loop_bytes" in s]
+    assert start and all(snippet_program(s) == s for s in start)
+    code = ["\n".join(ln.split("#", 1)[0] for ln in s.splitlines()) for s in snippets]
+    uses_plans = [s for s, c in zip(snippets, code, strict=True) if re.search(r"\bplans\b", c)]
+    assert uses_plans and all(snippet_program(s).startswith(SNIPPET_PREAMBLE) for s in uses_plans)
 
 
 def test_library_code_does_not_import_scipy():
@@ -322,7 +347,7 @@ def test_documented_commands_after_a_plain_install(fresh):
         futures = [pool.submit(job, *j) for j in _jobs(fill)]
         imports = pool.submit(_run, [python, "-c", IMPORT_ALL], work / "python", env)
         snippet_runs = [
-            pool.submit(_run, [python, "-c", SNIPPET_PREAMBLE + s], work / "python", env)
+            pool.submit(_run, [python, "-c", snippet_program(s)], work / "python", env)
             for s in snippets
         ]
         results = [r for f in futures for r in f.result()]
