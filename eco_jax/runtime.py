@@ -100,18 +100,26 @@ def set_cpu_threads(threads: int | None, *, strict: bool = True) -> bool:
     threads = check_threads(threads)
     if cpu_threads() == threads:
         return True
+    value = None if threads is None else str(threads)
+    return _set_before_start(f"set_cpu_threads({threads})", ENV, value, strict)
+
+
+def _set_before_start(call: str, name: str, value: str | None, strict: bool) -> bool:
+    """Set (`value`) or remove (None or empty) the environment variable `name`, which XLA reads
+    when jax's backend starts; once it has started, raise (`strict`) or return False and change
+    nothing."""
     if backend_started():
         if strict:
             raise RuntimeError(
-                f"set_cpu_threads({threads}): jax's CPU backend has already started in this "
-                f"process, with {ENV}={os.environ.get(ENV)!r}; call it before the first jax "
-                f"computation, or start Python with {ENV}={threads} in the environment"
+                f"{call}: jax's CPU backend has already started in this process, with "
+                f"{name}={os.environ.get(name)!r}; call it before the first jax computation, "
+                f"or start Python with {name}={value or ''!r} in the environment"
             )
         return False
-    if threads is None:
-        os.environ.pop(ENV, None)
+    if value:
+        os.environ[name] = value
     else:
-        os.environ[ENV] = str(threads)
+        os.environ.pop(name, None)
     return True
 
 
@@ -196,18 +204,5 @@ def set_small_loop_bytes(nbytes: int | None, *, strict: bool = True) -> bool:
     nbytes = check_loop_bytes(nbytes)
     if small_loop_bytes() == nbytes:
         return True
-    if backend_started():
-        if strict:
-            raise RuntimeError(
-                f"set_small_loop_bytes({nbytes}): jax's CPU backend has already started in "
-                f"this process, with {FLAGS_ENV}={os.environ.get(FLAGS_ENV)!r}; call it before "
-                f"the first jax computation, or start Python with {FLAGS_ENV}="
-                f"{loop_flags(nbytes)!r} in the environment"
-            )
-        return False
     flags = loop_flags(nbytes, os.environ.get(FLAGS_ENV, ""))
-    if flags:
-        os.environ[FLAGS_ENV] = flags
-    else:
-        os.environ.pop(FLAGS_ENV, None)
-    return True
+    return _set_before_start(f"set_small_loop_bytes({nbytes})", FLAGS_ENV, flags, strict)

@@ -22,18 +22,26 @@ def test_arguments_are_checked():
             runtime.worker_env(bad)
 
 
-def test_refused_once_the_backend_runs():
+@pytest.mark.parametrize(
+    "get, put, values",
+    [
+        (runtime.cpu_threads, runtime.set_cpu_threads, (7, 5)),
+        (runtime.small_loop_bytes, runtime.set_small_loop_bytes, (12345, 54321)),
+    ],
+    ids=["threads", "small loops"],
+)
+def test_refused_once_the_backend_runs(get, put, values):
     import jax.numpy as jnp
 
     jnp.zeros(1).block_until_ready()  # this process's backend runs
     assert runtime.backend_started()
-    current = runtime.cpu_threads()
-    other = 7 if current != 7 else 5
+    current = get()
+    other = values[0] if current != values[0] else values[1]
     before = dict(os.environ)
     with pytest.raises(RuntimeError, match="already started"):
-        runtime.set_cpu_threads(other)
-    assert runtime.set_cpu_threads(other, strict=False) is False
-    assert runtime.set_cpu_threads(current) is True  # what it is already: fine
+        put(other)
+    assert put(other, strict=False) is False
+    assert put(current) is True  # what it is already: fine
     assert dict(os.environ) == before  # nothing changed
 
 
@@ -43,6 +51,20 @@ def test_worker_env():
     assert env == {"PATH": "/bin", runtime.ENV: "1"} and base[runtime.ENV] == "3"
     assert runtime.worker_env(None, base) == {"PATH": "/bin"}
     assert runtime.worker_env(4)[runtime.ENV] == "4"
+
+
+def _probe(code: str, *args: str, env: dict, timeout: int = 120):
+    """Run `code` in a fresh Python (the repo as cwd) and return its last line, parsed as JSON."""
+    res = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        env=env,
+        cwd=helpers.ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 _PROBE = textwrap.dedent(
@@ -67,17 +89,7 @@ def test_pool_size_takes_effect_in_a_fresh_process():
     NPROC, which the README's throughput numbers rely on."""
     out = {}
     for n in (1, 4):
-        env = runtime.worker_env(None)
-        res = subprocess.run(
-            [sys.executable, "-c", _PROBE, str(n)],
-            env=env,
-            cwd=helpers.ROOT,
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
-        assert res.returncode == 0, res.stderr[-2000:]
-        out[n] = json.loads(res.stdout.strip().splitlines()[-1])
+        out[n] = _probe(_PROBE, str(n), env=runtime.worker_env(None))
         assert out[n]["asked"] == n and out[n]["started"]
     assert out[4]["threads"] - out[1]["threads"] >= 3, out
 
@@ -98,20 +110,6 @@ def test_loop_flags_keep_every_other_flag_and_option():
     for bad in (-1, 1.5, True, "4096"):
         with pytest.raises(ValueError, match="nbytes must be an integer >= 0 or None"):
             runtime.set_small_loop_bytes(bad)
-
-
-def test_small_loops_refused_once_the_backend_runs():
-    import jax.numpy as jnp
-
-    jnp.zeros(1).block_until_ready()
-    current = runtime.small_loop_bytes()
-    other = 12345 if current != 12345 else 54321
-    before = dict(os.environ)
-    with pytest.raises(RuntimeError, match="already started"):
-        runtime.set_small_loop_bytes(other)
-    assert runtime.set_small_loop_bytes(other, strict=False) is False
-    assert runtime.set_small_loop_bytes(current) is True
-    assert dict(os.environ) == before
 
 
 _LOOP_PROBE = textwrap.dedent(
@@ -148,16 +146,7 @@ def test_small_loop_kernels_take_effect_and_keep_the_results():
     for nbytes in ("unset", str(runtime.SMALL_LOOP_BYTES)):
         env = runtime.worker_env(None)
         env[runtime.FLAGS_ENV] = runtime.loop_flags(None, env.get(runtime.FLAGS_ENV, ""))
-        res = subprocess.run(
-            [sys.executable, "-c", _LOOP_PROBE, nbytes],
-            env=env,
-            cwd=helpers.ROOT,
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert res.returncode == 0, res.stderr[-2000:]
-        out[nbytes] = json.loads(res.stdout.strip().splitlines()[-1])
+        out[nbytes] = _probe(_LOOP_PROBE, nbytes, env=env, timeout=300)
     default, kernels = out["unset"], out[str(runtime.SMALL_LOOP_BYTES)]
     assert default["kernels"] == 0 and kernels["kernels"] == 3
     import numpy as np
@@ -178,9 +167,4 @@ def test_the_program_sets_small_loops_and_keeps_a_users_threshold():
     for flags, want in (("", runtime.SMALL_LOOP_BYTES), (runtime.loop_flags(0, ""), 0)):
         env = runtime.worker_env(None)
         env[runtime.FLAGS_ENV] = flags
-        res = subprocess.run(
-            [sys.executable, "-c", probe], env=env, cwd=helpers.ROOT,
-            capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert res.returncode == 0, res.stderr[-2000:]
-        assert json.loads(res.stdout.strip().splitlines()[-1]) == want
+        assert _probe(probe, env=env) == want
