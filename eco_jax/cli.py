@@ -708,7 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _own_process() -> None:
     """Settings for a process that is the ``eco-jax`` program (not a Python caller's): ECO's
     small while-loops compiled as one kernel each (``runtime.set_small_loop_bytes``; B = 1
-    refines about 1.3-1.8x faster, bench/RESULTS.md). A threshold already in ``XLA_FLAGS`` is
+    refines about 1.5-2.9x faster, bench/RESULTS.md). A threshold already in ``XLA_FLAGS`` is
     kept (``...byte_threshold=0`` turns it off)."""
     from . import runtime
 
