@@ -95,9 +95,7 @@ def cell(n: int, dtype: str, b: int, barrier: str | None, solver: str = "lm") ->
 def _child(n, dtype, b, threads, barrier=None, solver="lm", loops=False):
     from eco_jax import runtime
 
-    env = runtime.worker_env(threads)
-    nbytes = runtime.SMALL_LOOP_BYTES if loops else None
-    env[runtime.FLAGS_ENV] = runtime.loop_flags(nbytes, env.get(runtime.FLAGS_ENV, ""))
+    env = runtime.worker_env(threads, loop_bytes=runtime.SMALL_LOOP_BYTES if loops else None)
     args = [sys.executable, __file__, "--cell", str(n), dtype, str(b), "--solver", solver]
     if barrier:
         args += ["--barrier", barrier]

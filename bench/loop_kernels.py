@@ -84,9 +84,8 @@ def cell(n: int, dtype: str, b: int, out: str) -> dict:
 def run_config(config: str, n: int, dtype: str, b: int, out: str) -> dict:
     from eco_jax import runtime
 
-    env = runtime.worker_env(1)
     nbytes = runtime.SMALL_LOOP_BYTES if config == "loop kernels" else None
-    env[runtime.FLAGS_ENV] = runtime.loop_flags(nbytes, env.get(runtime.FLAGS_ENV, ""))
+    env = runtime.worker_env(1, loop_bytes=nbytes)
     args = [sys.executable, __file__, "--cell", str(n), dtype, str(b), out]
     res = subprocess.run(args, env=env, capture_output=True, text=True, timeout=900)
     if res.returncode:

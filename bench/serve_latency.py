@@ -94,8 +94,10 @@ def _driver_process(samples: int, ports, stop, drive_ms) -> None:
 def _proxy_process(upstream: int, ports, stop) -> None:
     from eco_jax import cli
 
-    cli._own_process()  # as the eco-jax program does (small loops as kernels, unless XLA_FLAGS
-    import jax  # sets a threshold: ...small_while_loop_byte_threshold=0 for XLA's default)
+    # as the eco-jax program does: small loops as kernels, unless XLA_FLAGS sets a threshold
+    # (...small_while_loop_byte_threshold=0 for XLA's default)
+    cli._own_process()
+    import jax
 
     jax.config.update("jax_enable_x64", True)  # as the CLI does
     from eco_jax.serve.alpasim import ProxyConfig, serving, warm_up

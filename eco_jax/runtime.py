@@ -72,13 +72,18 @@ def cpu_threads() -> int | None:
     return int(value)
 
 
+def _check_int(value, name: str, least: int) -> int | None:
+    """`value` when it is None or an integer >= `least`; raise ValueError naming `name` else."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+        raise ValueError(f"{name} must be an integer >= {least} or None, got {value!r}")
+    return value
+
+
 def check_threads(threads) -> int | None:
     """Validate a pool size: None (XLA's choice) or an integer >= 1; raise ValueError else."""
-    if threads is None:
-        return None
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads must be an integer >= 1 or None, got {threads!r}")
-    return threads
+    return _check_int(threads, "threads", 1)
 
 
 def set_cpu_threads(threads: int | None, *, strict: bool = True) -> bool:
@@ -123,18 +128,31 @@ def _set_before_start(call: str, name: str, value: str | None, strict: bool) -> 
     return True
 
 
-def worker_env(threads: int | None = 1, base: dict | None = None) -> dict:
+KEEP = "keep"  # worker_env(loop_bytes=KEEP): the base environment's small-loop threshold
+
+
+def worker_env(
+    threads: int | None = 1, base: dict | None = None, *, loop_bytes: int | None | str = KEEP
+) -> dict:
     """The environment for a worker process whose jax pool has `threads` threads.
 
     Args:
         threads: pool size >= 1, or None (XLA's choice: ``NPROC`` removed).
         base: the environment to start from (default ``os.environ``).
+        loop_bytes: the small-loop threshold in its ``XLA_FLAGS`` (``set_small_loop_bytes``;
+            None: removed, XLA's default), or ``KEEP`` (default): as in `base`.
     """
     threads = check_threads(threads)
     env = dict(os.environ if base is None else base)
     env.pop(ENV, None)
     if threads is not None:
         env[ENV] = str(threads)
+    if loop_bytes != KEEP:
+        flags = loop_flags(loop_bytes, env.get(FLAGS_ENV, ""))
+        if flags:
+            env[FLAGS_ENV] = flags
+        else:
+            env.pop(FLAGS_ENV, None)
     return env
 
 
@@ -163,11 +181,7 @@ def small_loop_bytes(flags: str | None = None) -> int | None:
 
 def check_loop_bytes(nbytes) -> int | None:
     """Validate a small-loop threshold: None (XLA's default) or an integer >= 0."""
-    if nbytes is None:
-        return None
-    if isinstance(nbytes, bool) or not isinstance(nbytes, int) or nbytes < 0:
-        raise ValueError(f"nbytes must be an integer >= 0 or None, got {nbytes!r}")
-    return nbytes
+    return _check_int(nbytes, "nbytes", 0)
 
 
 def loop_flags(nbytes: int | None, flags: str = "") -> str:

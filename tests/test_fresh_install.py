@@ -86,10 +86,15 @@ PREAMBLE_NAMES = ("jax", "np", "emulate", "windows_from_log", "io", "history", "
 PREAMBLE_NAMES += ("plans", "plan", "_log", "_w")
 
 
+def _code(snippet: str) -> str:
+    """A snippet without its comments."""
+    return "\n".join(line.split("#", 1)[0] for line in snippet.splitlines())
+
+
 def snippet_program(snippet: str) -> str:
     """The program a README snippet runs as: the preamble and the snippet, or the snippet alone
     when its code (comments aside) names nothing the preamble defines."""
-    code = "\n".join(line.split("#", 1)[0] for line in snippet.splitlines())
+    code = _code(snippet)
     uses = any(re.search(rf"\b{re.escape(n)}\b", code) for n in PREAMBLE_NAMES)
     return SNIPPET_PREAMBLE + snippet if uses else snippet
 
@@ -162,8 +167,7 @@ def test_a_process_start_snippet_runs_without_the_preamble():
     snippets = re.findall(r"```python\n(.*?)```", README, re.S)
     start = [s for s in snippets if "set_small_loop_bytes" in s]
     assert start and all(snippet_program(s) == s for s in start)
-    code = ["\n".join(ln.split("#", 1)[0] for ln in s.splitlines()) for s in snippets]
-    uses_plans = [s for s, c in zip(snippets, code, strict=True) if re.search(r"\bplans\b", c)]
+    uses_plans = [s for s in snippets if re.search(r"\bplans\b", _code(s))]
     assert uses_plans and all(snippet_program(s).startswith(SNIPPET_PREAMBLE) for s in uses_plans)
 
 

@@ -51,6 +51,14 @@ def test_worker_env():
     assert env == {"PATH": "/bin", runtime.ENV: "1"} and base[runtime.ENV] == "3"
     assert runtime.worker_env(None, base) == {"PATH": "/bin"}
     assert runtime.worker_env(4)[runtime.ENV] == "4"
+    flags = {runtime.FLAGS_ENV: "--a=1"}
+    env = runtime.worker_env(1, flags, loop_bytes=4096)
+    assert runtime.small_loop_bytes(env[runtime.FLAGS_ENV]) == 4096
+    assert env[runtime.FLAGS_ENV].startswith("--a=1 ")
+    assert runtime.worker_env(1, env, loop_bytes=None)[runtime.FLAGS_ENV] == "--a=1"
+    assert runtime.worker_env(1, env)[runtime.FLAGS_ENV] == env[runtime.FLAGS_ENV]  # kept
+    only = runtime.worker_env(1, {runtime.FLAGS_ENV: runtime.loop_flags(5)}, loop_bytes=None)
+    assert runtime.FLAGS_ENV not in only  # nothing left: the variable goes
 
 
 def _probe(code: str, *args: str, env: dict, timeout: int = 120):
@@ -144,8 +152,7 @@ def test_small_loop_kernels_take_effect_and_keep_the_results():
     Fails if jaxlib stops reading the option, which the README's B = 1 numbers rely on."""
     out = {}
     for nbytes in ("unset", str(runtime.SMALL_LOOP_BYTES)):
-        env = runtime.worker_env(None)
-        env[runtime.FLAGS_ENV] = runtime.loop_flags(None, env.get(runtime.FLAGS_ENV, ""))
+        env = runtime.worker_env(None, loop_bytes=None)
         out[nbytes] = _probe(_LOOP_PROBE, nbytes, env=env, timeout=300)
     default, kernels = out["unset"], out[str(runtime.SMALL_LOOP_BYTES)]
     assert default["kernels"] == 0 and kernels["kernels"] == 3
