@@ -187,20 +187,26 @@ def _refined_trajectory(
     result = common_pb2.Trajectory()
     result.poses.extend(p for p in traj.poses if p.timestamp_us <= now_us)
     if not np.any(ts == now_us):
-        result.poses.add(timestamp_us=now_us, pose=_pose(out.positions[0], out.quaternions[0]))
+        _add_pose(result.poses, now_us, out.positions[0], out.quaternions[0])
     for j in np.flatnonzero(inner_out):
-        result.poses.add(
-            timestamp_us=int(out.timestamps_us[j]), pose=_pose(out.positions[j], out.quaternions[j])
-        )
+        _add_pose(result.poses, int(out.timestamps_us[j]), out.positions[j], out.quaternions[j])
     result.poses.extend(p for p in traj.poses if p.timestamp_us >= end_us)
     return result
 
 
-def _pose(p: np.ndarray, q: np.ndarray) -> common_pb2.Pose:
-    return common_pb2.Pose(
-        vec=common_pb2.Vec3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
-        quat=common_pb2.Quat(w=float(q[0]), x=float(q[1]), y=float(q[2]), z=float(q[3])),
-    )
+def _add_pose(poses, t_us: int, p: np.ndarray, q: np.ndarray) -> None:
+    """Append a pose to a repeated ``PoseAtTime`` field, written in place.
+
+    In place, not from ``common_pb2.Pose(vec=Vec3(...), ...)``: every message built on its own
+    gets its own upb arena, and protobuf's Python runtime calls ``malloc_trim(0)`` once every
+    10,000 arena frees. In a process with jax's heap a trim takes 5-60 ms, inside whichever
+    ``drive`` call made the 10,000th free. Three arenas a pose made that one call in about 100
+    (``bench/serve_latency.py``'s p99); in place, the whole refined trajectory takes one.
+    """
+    m = poses.add(timestamp_us=t_us)
+    vec, quat = m.pose.vec, m.pose.quat
+    vec.x, vec.y, vec.z = float(p[0]), float(p[1]), float(p[2])
+    quat.w, quat.x, quat.y, quat.z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
 
 
 class EgodriverProxy(grpc.GenericRpcHandler):
