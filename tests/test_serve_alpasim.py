@@ -617,6 +617,38 @@ def test_trajectories_eco_cannot_refine_are_named():
         alpasim_serve._refined_trajectory(ad, _trajectory_proto(rel, xy, later), later)
 
 
+def test_refined_poses_are_written_in_place(x64, monkeypatch):
+    """The refined trajectory is built without a standalone message per pose: each one is an
+    upb arena, and protobuf's Python runtime calls malloc_trim(0) every 10,000 arena frees (5-60
+    ms inside a drive call in a process with jax's heap; bench/RESULTS.md). The poses written in
+    place are the adapter's refined poses."""
+    ad = AlpasimAdapter()
+    for j in range(11):
+        ad.submit_egomotion(j * STEP_US, [0.8 * j, 0.02 * j * j, 0], [1, 0, 0, 0])
+    now = 10 * STEP_US
+    rel = np.round(np.arange(0, 3.01, 0.1), 6)
+    rng = np.random.default_rng(3)
+    xy = np.stack([8 + 8 * rel, 0.3 * rng.standard_normal(rel.size)], -1)
+    traj = _trajectory_proto(rel, xy, now)
+    expected = ad.refine(_numpy_trajectory(traj), now)
+
+    def standalone(*args, **kwargs):
+        raise AssertionError("a standalone pose message was built")
+
+    for name in ("Pose", "PoseAtTime", "Vec3", "Quat"):
+        monkeypatch.setattr(common_pb2, name, standalone)
+    out = alpasim_serve._refined_trajectory(ad, traj, now)
+    monkeypatch.undo()
+    got = _numpy_trajectory(out)
+    inner = (expected.timestamps_us > now) & (expected.timestamps_us < now + 3_000_000)
+    rows = np.isin(got.timestamps_us, expected.timestamps_us[inner])
+    assert rows.sum() == inner.sum() > 20
+    f32 = np.float32  # the wire's Vec3 and Quat fields are 32-bit floats
+    np.testing.assert_array_equal(got.positions[rows, :2], f32(expected.positions[inner, :2]))
+    np.testing.assert_array_equal(got.quaternions[rows], f32(expected.quaternions[inner]))
+    assert np.abs(got.positions[rows, :2] - xy[1:-1]).max() > 1e-3  # ECO moved them
+
+
 def test_cli_serve_alpasim_options():
     from eco_jax import cli
 
