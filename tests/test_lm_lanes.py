@@ -61,6 +61,29 @@ def test_queue_matches_the_per_plan_solve(x64):
         assert np.all(got.num_steps <= cfg.maxiter)
 
 
+def test_queue_results_do_not_depend_on_lanes_or_refill(x64):
+    """A job runs the same iterations in whichever lane and on whichever trip it starts: one lane
+    per job (no refill), a lane count that does not divide the jobs, and one refill a trip (the
+    other finished lanes wait, some of them at the iteration cap) give the same iterations and
+    the same answers to round-off (each is its own compiled program)."""
+    plans, hist, mask = _batch(96, seed=1)
+    b = plans.shape[0]
+    w = cost.Weights(*(jnp.full((b,), v) for v in cost.Weights()))
+    lp = lm_lanes.lane_problems(_problems(plans, hist, mask), w)
+    starts = jnp.transpose(plans, (2, 1, 0))  # the joint problem, (3, N, J)
+    run = jax.jit(lm_lanes.solve_lanes, static_argnames=("config", "lanes", "refill"))
+    for cfg in (GaussNewtonConfig(), GaussNewtonConfig(maxiter=3)):
+        ref = run(starts, lp, config=cfg, lanes=b)
+        capped = np.asarray(ref.num_steps) == cfg.maxiter
+        assert capped.any() == (cfg.maxiter == 3)
+        for lanes, refill in ((16, 1), (16, 16), (7, None)):
+            got = run(starts, lp, config=cfg, lanes=lanes, refill=refill)
+            np.testing.assert_array_equal(got.num_steps, ref.num_steps)
+            np.testing.assert_array_equal(got.converged, ref.converged)
+            np.testing.assert_allclose(got.value, ref.value, rtol=1e-13)
+            np.testing.assert_allclose(got.x, ref.x, rtol=0, atol=1e-12)
+
+
 def test_refine_routes_large_lm_batches_through_the_queue(x64):
     plans, hist, mask = _batch(133, seed=3)
     big = eco.refine(plans, hist, mask)

@@ -88,6 +88,7 @@ from .lm_lanes_problem import lanewise
 # 16 / 32 / 64 lanes 30.3 / 25.6 / 29.7; B = 64: 16 / 32 / 64 lanes 44.4 / 39.3 / 58.7
 LANES = 192
 MIN_LANES = 32
+REFILL_SHARE = 4  # solve_lanes, float32: lanes // REFILL_SHARE lanes may take a job per trip
 
 
 def _materialize(go, fn, *args):
@@ -278,6 +279,7 @@ def solve_lanes(
     lanes: int,
     *,
     turn: str = "paper",
+    refill: int | None = None,
 ) -> LaneResult:
     """Run LM job by job on `lanes` lanes: job j solves problem ``lp[..., j]`` from
     ``starts[..., j]`` (C = 3 poses, or C = 2 positions with the headings solved apart).
@@ -289,12 +291,25 @@ def solve_lanes(
     the carried linearisation took 16.6 to 15.3 us per plan; packing the gathered leaves into one
     array was slower (its transposes, or XLA fusing the gather into every consumer).
 
+    At most `refill` lanes take a job per trip (the first finished ones, in lane order). Below
+    `lanes`, the trip gathers `refill` jobs and writes them into those lanes, instead of
+    gathering a job for every lane and selecting; a finished lane beyond them keeps its result,
+    already written, and takes a job on a later trip. Each job runs the same iterations in any
+    lane, so the results do not depend on `lanes` or `refill` (to round-off: each is its own
+    program). Measured at B = 4096, 192 lanes, one thread (about 27 lanes finish per trip), the
+    queue alone: refilling 48 took float32 2.64 -> 2.46 us per plan at N = 6 and 3.70 -> 3.45 at
+    N = 8 (lower in each of six alternating rounds; through ``eco.refine``, three alternating
+    runs, 3.5-4.0 -> 3.2-3.3 and 5.5-5.9 -> 4.9-5.6 us); float64 moved within the noise (4.88
+    -> 5.06 and 8.02 -> 7.84 us), so float64 keeps the full refill, its program unchanged.
+
     Args:
         starts: (C, N, J) start poses, batch last.
         lp: lane problems of the J jobs.
         config: LM settings (``maxiter``, ``tol``, ``damping``, ``accept``).
         lanes: static lane count (<= J).
         turn: the turn-penalty variant (static).
+        refill: lanes that may take a job per trip (static). Default: float32 a quarter of
+            the lanes (``REFILL_SHARE``), at least 1; float64 every lane (`lanes`).
 
     Returns:
         LaneResult per job.
@@ -302,6 +317,9 @@ def solve_lanes(
     total = starts.shape[-1]
     dtype = starts.dtype
     lanes = max(1, min(lanes, total))
+    if refill is None:  # float32 gains from the narrow refill, float64 does not (docstring)
+        refill = max(1, lanes // REFILL_SHARE) if dtype == jnp.float32 else lanes
+    refill = max(1, min(refill, lanes))
     lin_fn = functools.partial(
         linearize if starts.shape[0] == 3 else linearize_positions, turn=turn
     )
@@ -327,17 +345,19 @@ def solve_lanes(
     )
     lane_job = jnp.arange(lanes)
     first = _take(jobs, lane_job)
+    narrow = refill < lanes  # a narrow refill carries which finished lanes wait for a job
     carry = (out, lane_job, first, fresh(lanes), jnp.asarray(lanes))
+    carry += (jnp.zeros((lanes,), bool),) if narrow else ()
 
     def cond(c):
         return jnp.any(c[1] < total)
 
     def body(c):
-        out, lane_job, (x, prob, lin), state, nxt = c
+        out, lane_job, (x, prob, lin), state, nxt = c[:5]
         live = lane_job < total
         x, state, info, lin = update_carried(x, state, prob, config, lin, turn=turn)
         fin = live & (state.converged | (state.num_steps >= config.maxiter))
-        dest = jnp.where(fin, lane_job, total)
+        dest = jnp.where(fin & ~c[5] if narrow else fin, lane_job, total)  # written once a job
 
         def put(a, v):
             return a.at[..., dest].set(v, mode="drop")
@@ -349,14 +369,28 @@ def solve_lanes(
             num_steps=put(out.num_steps, state.num_steps),
             converged=put(out.converged, state.converged),
         )
-        new_job = nxt + jnp.cumsum(fin) - 1
-        take = fin & (new_job < total)
-        lane_job = jnp.where(fin, jnp.where(take, new_job, total), lane_job)
-        refill = _take(jobs, new_job)
         keep = (x, prob, lin), state
-        new = refill, fresh(lanes)
-        (x, prob, lin), state = jax.tree.map(lambda n, k: jnp.where(take, n, k), new, keep)
-        return out, lane_job, (x, prob, lin), state, nxt + jnp.sum(fin)
+        if not narrow:  # a job gathered for every lane, selected where the lane takes it
+            new_job = nxt + jnp.cumsum(fin) - 1
+            take = fin & (new_job < total)
+            lane_job = jnp.where(fin, jnp.where(take, new_job, total), lane_job)
+            new = _take(jobs, new_job), fresh(lanes)
+            (x, prob, lin), state = jax.tree.map(lambda n, k: jnp.where(take, n, k), new, keep)
+            return out, lane_job, (x, prob, lin), state, nxt + jnp.sum(fin)
+        # the first `refill` finished lanes take the next jobs, gathered and written into them;
+        # a finished lane with no job left idles, one beyond `refill` waits for a later trip
+        # (its iterations meanwhile are discarded: its result is already written)
+        rank = jnp.cumsum(fin) - 1  # the finished lanes in lane order
+        new_job = nxt + rank
+        take = fin & (rank < refill) & (new_job < total)
+        lane_job = jnp.where(take, new_job, jnp.where(fin & (new_job >= total), total, lane_job))
+        waiting = fin & ~take & (lane_job < total)
+        slots = jnp.nonzero(take, size=refill, fill_value=lanes)[0]  # slot i takes job nxt + i
+        new = _take(jobs, nxt + jnp.arange(refill)), fresh(refill)
+        (x, prob, lin), state = jax.tree.map(
+            lambda n, k: k.at[..., slots].set(n, mode="drop"), new, keep
+        )
+        return out, lane_job, (x, prob, lin), state, nxt + jnp.sum(take), waiting
 
     return lax.while_loop(cond, body, carry)[0]
 
