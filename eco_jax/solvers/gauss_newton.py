@@ -95,9 +95,11 @@ class GaussNewtonConfig:
             (Newton) for the step after an accepted step with gain ratio > ``hybrid_rho``, back
             to Gauss-Newton after a rejected one. Stiff turns (all turn residuals active) make
             Gauss-Newton converge linearly (||g|| halving per step for 20+ iterations); Newton
-            ends that phase. On 1,368 real-log plans, mean / max iterations 7.13 / 46
+            ends that phase. On 1,368 real-log plans, with Nielsen's damping constants and the
+            switch at 0.75 (the settings of the time), mean / max iterations 7.13 / 46
             ("gauss_newton") -> 6.36 / 35 ("hybrid"), same objectives (99.93 % at or below
-            scipy L-BFGS-B). "gauss_newton" or "exact" (Newton throughout: median 15
+            scipy L-BFGS-B); today's defaults below take "hybrid" to 5.92 (N = 6, float64, over
+            12,800 plans). "gauss_newton" or "exact" (Newton throughout: median 15
             iterations, its Hessian is indefinite far from the optimum) on request.
         hybrid_rho: the gain ratio above which an accepted step switches ``hessian="hybrid"`` to
             Newton (``HYBRID_RHO``). 0.75 before; Newton pays only in the final phase, where the
