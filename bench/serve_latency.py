@@ -8,14 +8,16 @@ proxies (one refining, one ``--dry-run``, in one process, compiled before servin
 the same arc at 10 Hz with its egomotion submitted before every ``drive``, the three paths'
 drive calls interleaved step by step (rotating order) so load drifts hit all three alike.
 
-Columns: wall time of one ``drive`` call seen by the runtime (p50, p99) for the driver directly,
-through the dry-run proxy (the gRPC hop: two more (de)serialisations and a second loopback
-call) and through the refining proxy (the hop plus ECO on every trajectory); the overhead rows
-are the paired per-step differences to the direct call. The driver's own ``drive`` method varies
-from call to call (Python building 31 poses: 2.9 ms p50, 5 ms p99 here), and a paired
-difference of two calls carries that variation twice; the "less the driver's time" rows subtract
-the time the driver itself spent in ``drive`` on each call (measured inside the driver process),
-so they read the proxy's own cost. The goal is judged on the plain paired rows.
+Columns: wall time of one ``drive`` call seen by the runtime (p50, p99, max) for the driver
+directly, through the dry-run proxy (the gRPC hop: two more (de)serialisations and a second
+loopback call) and through the refining proxy (the hop plus ECO on every trajectory); the
+overhead rows are the paired per-step differences to the direct call, with how many calls'
+overhead exceeds the goal ("over 5 ms"): the max and that count show rare stalls that a p99 of a
+few hundred calls hides. The driver's own ``drive`` method varies from call to call (Python
+building 31 poses: 2.9 ms p50, 5 ms p99 here), and a paired difference of two calls carries that
+variation twice; the "less the driver's time" rows subtract the time the driver itself spent in
+``drive`` on each call (measured inside the driver process), so they read the proxy's own cost.
+The goal is judged on the plain paired rows.
 """
 
 import argparse
@@ -174,6 +176,21 @@ def _run(calls: int, samples: int):
     return {name: np.array(ts) for name, ts in times.items()}, drv, warm, refined
 
 
+def _row(label: str, ms: np.ndarray, overhead: bool = True) -> None:
+    """A table row: calls, p50, p99, the largest, and (an overhead row) how many exceed the goal;
+    NaN values (calls the driver's times did not match) are left out.
+
+    The last two columns show what a p99 of a few hundred calls cannot: a stall that hits about
+    one call in a hundred (as protobuf's malloc_trim did, bench/RESULTS.md) sets the largest
+    value whether or not it moves the p99."""
+    ms = ms[np.isfinite(ms)]
+    over = int((ms > GOAL_P99_MS).sum()) if overhead else "-"
+    print(
+        f"| {label} | {len(ms)} | {np.percentile(ms, 50):.2f} | {np.percentile(ms, 99):.2f} | "
+        f"{ms.max():.2f} | {over} |"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="60 calls a path (CI smoke)")
@@ -197,22 +214,15 @@ def main() -> None:
         f"poses (0.1 s to 3 s) a drive; ECO refined {refined} of {calls} plans; proxy warm-up "
         f"{warm:.1f} s"
     )
-    print("| path | calls | p50 ms | p99 ms |")
-    print("|---|---|---|---|")
+    print(f"| path | calls | p50 ms | p99 ms | max ms | over {GOAL_P99_MS:.0f} ms |")
+    print("|---|---|---|---|---|---|")
     for name, ts in times.items():
-        print(f"| {name} | {len(ts)} | {np.percentile(ts, 50):.2f} | {np.percentile(ts, 99):.2f} |")
+        _row(name, ts, overhead=False)
     for name in ("dry-run proxy", "ECO proxy"):
-        d = times[name] - times["direct"]
-        print(
-            f"| overhead, {name} - direct (paired) | {len(d)} | {np.percentile(d, 50):.2f} | "
-            f"{np.percentile(d, 99):.2f} |"
-        )
+        _row(f"overhead, {name} - direct (paired)", times[name] - times["direct"])
     for name in ("dry-run proxy", "ECO proxy"):
         d = (times[name] - drv[name]) - (times["direct"] - drv["direct"])
-        print(
-            f"| overhead less the driver's drive() time, {name} | {np.isfinite(d).sum()} | "
-            f"{np.nanpercentile(d, 50):.2f} | {np.nanpercentile(d, 99):.2f} |"
-        )
+        _row(f"overhead less the driver's drive() time, {name}", d)
     own = np.concatenate(list(drv.values()))
     print(
         f"# the driver's own drive(): p50 {np.nanpercentile(own, 50):.2f} ms, p99 "
