@@ -284,7 +284,10 @@ class Echo(grpc.GenericRpcHandler):
         context.abort(getattr(grpc.StatusCode, request.decode()), f"failed as asked: {request}")
 
 
-GRPC_TIMEOUT_ROUNDING_S = 1e-3  # allowance per hop for gRPC rounding a timeout up (see below)
+# allowance per hop for gRPC rounding a timeout up: gRPC core encodes a 1-10 s timeout in units of
+# 10 ms, rounded up (Timeout::FromMillis, DivideRoundingUp(millis, 10)), after the deadline's own
+# rounding to whole milliseconds
+GRPC_TIMEOUT_ROUNDING_S = 0.011
 
 
 @pytest.fixture(scope="module")
@@ -308,9 +311,9 @@ def test_unknown_methods_forwarded_with_metadata_deadline_and_status(echo_proxy)
     assert dict(call.initial_metadata())["up-initial"] == "hello"
     trailing = dict(call.trailing_metadata())
     assert trailing["up-key"] == "v1" and trailing["up-bin"] == b"\x00\xff"
-    # the deadline travelled upstream. gRPC core says its timeout encoding "may round up"
-    # (timeout_encoding.h), on each of the two hops, so the driver can see a little more than
-    # the 5 s: 5.001 s once, in a fresh-venv run of the suite; 1 ms a hop is allowed
+    # the deadline travelled upstream. gRPC rounds the timeout up on each of the two hops
+    # (GRPC_TIMEOUT_ROUNDING_S), so the driver can see a little more than the 5 s: 5.001 s and
+    # 5.009 s in fresh-venv runs of the suite; without the deadline it would see ~9e18 s
     assert 3.0 < float(trailing["up-remaining"]) <= 5.0 + 2 * GRPC_TIMEOUT_ROUNDING_S
     stream = echo_proxy.stream_stream("/echo.Echo/stream")
     assert list(stream(iter([b"ab", b"cd"]), timeout=5.0)) == [b"ab", b"ba", b"cd", b"dc"]
