@@ -345,19 +345,24 @@ def solve_lanes(
     )
     lane_job = jnp.arange(lanes)
     first = _take(jobs, lane_job)
-    narrow = refill < lanes  # a narrow refill carries which finished lanes wait for a job
+    narrow = refill < lanes
     carry = (out, lane_job, first, fresh(lanes), jnp.asarray(lanes))
-    carry += (jnp.zeros((lanes,), bool),) if narrow else ()
 
     def cond(c):
         return jnp.any(c[1] < total)
 
     def body(c):
-        out, lane_job, (x, prob, lin), state, nxt = c[:5]
+        out, lane_job, (x, prob, lin), state, nxt = c
         live = lane_job < total
+
+        def finished(state):
+            return live & (state.converged | (state.num_steps >= config.maxiter))
+
+        # a narrow refill: a lane finished before this trip waits for a job, its result written
+        before = finished(state) if narrow else None
         x, state, info, lin = update_carried(x, state, prob, config, lin, turn=turn)
-        fin = live & (state.converged | (state.num_steps >= config.maxiter))
-        dest = jnp.where(fin & ~c[5] if narrow else fin, lane_job, total)  # written once a job
+        fin = finished(state)
+        dest = jnp.where(fin & ~before if narrow else fin, lane_job, total)  # written once a job
 
         def put(a, v):
             return a.at[..., dest].set(v, mode="drop")
@@ -384,13 +389,12 @@ def solve_lanes(
         new_job = nxt + rank
         take = fin & (rank < refill) & (new_job < total)
         lane_job = jnp.where(take, new_job, jnp.where(fin & (new_job >= total), total, lane_job))
-        waiting = fin & ~take & (lane_job < total)
         slots = jnp.nonzero(take, size=refill, fill_value=lanes)[0]  # slot i takes job nxt + i
         new = _take(jobs, nxt + jnp.arange(refill)), fresh(refill)
         (x, prob, lin), state = jax.tree.map(
             lambda n, k: k.at[..., slots].set(n, mode="drop"), new, keep
         )
-        return out, lane_job, (x, prob, lin), state, nxt + jnp.sum(take), waiting
+        return out, lane_job, (x, prob, lin), state, nxt + jnp.sum(take)
 
     return lax.while_loop(cond, body, carry)[0]
 
