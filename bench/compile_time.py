@@ -46,26 +46,20 @@ def cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     jax.config.update("jax_enable_compilation_cache", False)
-    import jax.numpy as jnp
     import numpy as np
 
     sys.path.insert(0, str(HERE))
     import refine_throughput as rt
 
     import eco_jax as eco
-    from eco_jax.metrics.deficit import Limits, limits_preset
+    from eco_jax.metrics.deficit import limits_preset
 
     refine_mod = importlib.import_module("eco_jax.refine")  # the module, not the function
     plans, hist, mask = rt.load_plans(n, b, seed=1)
-    f = np.dtype(dtype)
-    args = (
-        jnp.asarray(plans, f),
-        jnp.asarray(hist, f),
-        jnp.asarray(mask, bool),
-        eco.Weights(*(jnp.asarray(v, f) for v in eco.Weights())),
-        jnp.asarray(refine_mod.DEFAULT_DT, f),
-        Limits(*(jnp.asarray(v, f) for v in limits_preset("paper"))),
+    args = refine_mod._solve_args(  # refine's own casts, then on the device once
+        plans, hist, mask, eco.Weights(), dtype, refine_mod.DEFAULT_DT, limits_preset("paper")
     )
+    args = jax.device_put(args)
     static = dict(
         boundary=eco.Boundary(), config=refine_mod._solver_config(solver), turn="paper", guard=None
     )
@@ -93,7 +87,6 @@ def run_cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
     from eco_jax import runtime
 
     env = runtime.worker_env(1)  # one XLA thread, as the bench's other one-thread rows
-    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
     cmd = [sys.executable, __file__, "--cell", solver, str(n), dtype, str(b), emitter]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
     if proc.returncode:

@@ -318,9 +318,9 @@ def _solver_config(solver) -> gauss_newton.GaussNewtonConfig | lbfgs.LbfgsConfig
     )
 
 
-def _refine(
-    plans, history, history_mask, weights, boundary, config, dtype, dt, turn, guard, limits
-) -> RefineResult:
+def _solve_args(plans, history, history_mask, weights, dtype, dt, limits) -> tuple:
+    """The array arguments of ``_solve_batch`` (plans, history, history_mask, weights, dt,
+    limits), cast to `dtype`: what ``refine`` compiles for (bench/compile_time.py stages it)."""
     # host-side conversion for concrete inputs: the jit call then transfers everything at once
     xp = np if isinstance(plans, np.ndarray) else jnp
     plans = xp.asarray(plans, dtype)
@@ -330,9 +330,14 @@ def _refine(
     w = cost.Weights(*(xp.asarray(v, dtype) for v in weights))
     dt = xp.asarray(dt, dtype)
     lim = Limits(*(xp.asarray(v, dtype) for v in limits))
-    return _solve_batch(
-        plans, history, xp.asarray(history_mask, bool), w, dt, lim, boundary, config, turn, guard
-    )
+    return plans, history, xp.asarray(history_mask, bool), w, dt, lim
+
+
+def _refine(
+    plans, history, history_mask, weights, boundary, config, dtype, dt, turn, guard, limits
+) -> RefineResult:
+    args = _solve_args(plans, history, history_mask, weights, dtype, dt, limits)
+    return _solve_batch(*args, boundary, config, turn, guard)
 
 
 @jax.jit(static_argnames=("boundary", "config", "turn", "guard"))
