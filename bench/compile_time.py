@@ -15,7 +15,9 @@ The cell stages ``refine``'s compiled program (``eco_jax.refine._solve_batch``, 
 (``refine_throughput.load_plans``):
 - ``.trace``;
 - ``.lower`` (StableHLO);
-- ``.compile``, XLA.
+- ``.compile``, XLA: its wall time, its CPU time (XLA compiles the kernels of one program on
+  several threads: "XLA cpu s" over "XLA compile s" is how many cores it kept busy) and the
+  number of kernels (fusions) in the compiled program, which its codegen time follows.
 
 The last column is one warm call, us per plan, the median of 5. Emitters:
 - "default": XLA's CPU fusion emitters, as ``eco.refine`` compiles;
@@ -30,6 +32,7 @@ The cells of a round alternate their emitters, and each round reverses the order
 import argparse
 import importlib
 import json
+import re
 import subprocess
 import sys
 import time
@@ -67,9 +70,10 @@ def cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
     traced = refine_mod._solve_batch.trace(*args, **static)
     t1 = time.perf_counter()
     lowered = traced.lower()
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     compiled = lowered.compile(compiler_options=EMITTERS[emitter] or None)
-    t3 = time.perf_counter()
+    t3, c3 = time.perf_counter(), time.process_time()
+    kernels = len(re.findall(r"= \S+ fusion\(", compiled.as_text()))
     out = jax.block_until_ready(compiled(*args))
     times = []
     for _ in range(5):
@@ -77,7 +81,8 @@ def cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - s)
     return {
-        "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2,
+        "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2, "compile_cpu": c3 - c2,
+        "kernels": kernels,
         "us": 1e6 * float(np.median(times)) / b, "conv": float(np.mean(out.converged)),
         "obj": float(np.sum(out.objective)),
     }  # fmt: skip
@@ -119,10 +124,11 @@ def main() -> int:
         f"B = {args.b}: {machine()}"
     )
     print(
-        "| round | solver | N | dtype | emitter | trace s | lower s | XLA compile s | total s | "
-        f"<= {GOAL_S:.0f} s | warm us/plan | converged | objective sum |"
+        "| round | solver | N | dtype | emitter | trace s | lower s | XLA compile s | "
+        f"XLA cpu s | kernels | total s | <= {GOAL_S:.0f} s | warm us/plan | converged | "
+        "objective sum |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for solver in args.solvers:
         for n in args.ns:
             for dtype in args.dtypes:
@@ -134,7 +140,8 @@ def main() -> int:
                         print(
                             f"| {r + 1} | {solver} | {n} | {dtype} | {emitter} | "
                             f"{c['trace']:.2f} | {c['lower']:.2f} | {c['compile']:.2f} | "
-                            f"{total:.2f} | {'yes' if total <= GOAL_S else 'no'} | "
+                            f"{c['compile_cpu']:.2f} | {c['kernels']} | {total:.2f} | "
+                            f"{'yes' if total <= GOAL_S else 'no'} | "
                             f"{c['us']:.2f} | {c['conv']:.4f} | {c['obj']:.10g} |",
                             flush=True,
                         )
