@@ -17,7 +17,9 @@ The cell stages ``refine``'s compiled program (``eco_jax.refine._solve_batch``, 
 - ``.lower`` (StableHLO);
 - ``.compile``, XLA: its wall time, its CPU time (XLA compiles the kernels of one program on
   several threads: "XLA cpu s" over "XLA compile s" is how many cores it kept busy) and the
-  number of kernels (fusions) in the compiled program, which its codegen time follows.
+  number of kernels (fusions) in the compiled program, which its codegen time follows;
+- the machine's steal and idle time over XLA's compile (``/proc/stat``, ``_host.py``): with
+  "XLA cpu s", where the two cores went (XLA's threads, other guests of the host, nobody).
 
 The last column is one warm call, us per plan, the median of 5. Emitters:
 - "default": XLA's CPU fusion emitters, as ``eco.refine`` compiles;
@@ -70,9 +72,12 @@ def cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
     traced = refine_mod._solve_batch.trace(*args, **static)
     t1 = time.perf_counter()
     lowered = traced.lower()
-    t2, c2 = time.perf_counter(), time.process_time()
+    from _host import cpu_times, shares
+
+    t2, c2, h2 = time.perf_counter(), time.process_time(), cpu_times()
     compiled = lowered.compile(compiler_options=EMITTERS[emitter] or None)
-    t3, c3 = time.perf_counter(), time.process_time()
+    t3, c3, h3 = time.perf_counter(), time.process_time(), cpu_times()
+    steal, idle = shares(h2, h3)
     kernels = len(re.findall(r"= \S+ fusion\(", compiled.as_text()))
     out = jax.block_until_ready(compiled(*args))
     times = []
@@ -82,7 +87,7 @@ def cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
         times.append(time.perf_counter() - s)
     return {
         "trace": t1 - t0, "lower": t2 - t1, "compile": t3 - t2, "compile_cpu": c3 - c2,
-        "kernels": kernels,
+        "kernels": kernels, "steal": steal, "idle": idle,
         "us": 1e6 * float(np.median(times)) / b, "conv": float(np.mean(out.converged)),
         "obj": float(np.sum(out.objective)),
     }  # fmt: skip
@@ -125,10 +130,10 @@ def main() -> int:
     )
     print(
         "| round | solver | N | dtype | emitter | trace s | lower s | XLA compile s | "
-        f"XLA cpu s | kernels | total s | <= {GOAL_S:.0f} s | warm us/plan | converged | "
-        "objective sum |"
+        f"XLA cpu s | steal / idle % | kernels | total s | <= {GOAL_S:.0f} s | warm us/plan | "
+        "converged | objective sum |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for solver in args.solvers:
         for n in args.ns:
             for dtype in args.dtypes:
@@ -140,7 +145,8 @@ def main() -> int:
                         print(
                             f"| {r + 1} | {solver} | {n} | {dtype} | {emitter} | "
                             f"{c['trace']:.2f} | {c['lower']:.2f} | {c['compile']:.2f} | "
-                            f"{c['compile_cpu']:.2f} | {c['kernels']} | {total:.2f} | "
+                            f"{c['compile_cpu']:.2f} | {c['steal']:.1f} / {c['idle']:.1f} | "
+                            f"{c['kernels']} | {total:.2f} | "
                             f"{'yes' if total <= GOAL_S else 'no'} | "
                             f"{c['us']:.2f} | {c['conv']:.4f} | {c['obj']:.10g} |",
                             flush=True,

@@ -1,23 +1,37 @@
 """Per-call overhead of the AlpaSim egodriver proxy (``eco-jax serve alpasim``) on ``drive``.
 
-Run ``python bench/serve_latency.py`` (300 calls a path; ``--quick``: 60, a CI smoke). Three
-processes, as deployed: a driver (a carla-driver-interface ``BaseDriver`` in alpasim mode whose
-plan is an arc plus AR(1) noise, 0.1 s poses to 3 s, ``--samples`` sampled alternatives), the
-proxies (one refining, one ``--dry-run``, in one process, compiled before serving with
-``serve.alpasim.warm_up``), and this client, the runtime: one session per path, an ego driving
-the same arc at 10 Hz with its egomotion submitted before every ``drive``, the three paths'
-drive calls interleaved step by step (rotating order) so load drifts hit all three alike.
+Run ``python bench/serve_latency.py`` (300 calls a path; ``--quick``: 60, a CI smoke). Four
+processes, as deployed plus a baseline: a driver (a carla-driver-interface ``BaseDriver`` in
+alpasim mode whose plan is an arc plus AR(1) noise, 0.1 s poses to 3 s, ``--samples`` sampled
+alternatives); the proxies (one refining, one ``--dry-run``, in one process, compiled before
+serving with ``serve.alpasim.warm_up``); a bare forwarder; and this client, the runtime: one
+session per path, an ego driving the same arc at 10 Hz with its egomotion submitted before every
+``drive``, the four paths' drive calls interleaved step by step (rotating order) so load drifts
+hit all of them alike.
 
 Columns: wall time of one ``drive`` call seen by the runtime (p50, p99, max) for the driver
-directly, through the dry-run proxy (the gRPC hop: two more (de)serialisations and a second
-loopback call) and through the refining proxy (the hop plus ECO on every trajectory); the
-overhead rows are the paired per-step differences to the direct call, with how many calls'
-overhead exceeds the goal ("over 5 ms"): the max and that count show rare stalls that a p99 of a
-few hundred calls hides. The driver's own ``drive`` method varies from call to call (Python
-building 31 poses: 2.9 ms p50, 5 ms p99 here), and a paired difference of two calls carries that
+directly; through the bare forwarder, the lean baseline (a dozen lines of grpcio that relay
+every unary call's bytes and deadline, no metadata, in a process of its own that imports
+neither jax nor eco_jax: what any Python gRPC hop costs on this machine); through the dry-run
+proxy (the same hop in eco_jax's proxy process) and through the refining proxy (the hop plus
+ECO on every trajectory). The overhead rows are the paired per-step differences to the direct
+call, with how many calls' overhead exceeds the goal ("over 5 ms"): the max and that count show
+rare stalls that a p99 of a few hundred calls hides. The driver's own ``drive`` method varies
+from call to call (Python building 31 poses: 2.9 ms p50 and 5 ms p99 on the Intel Xeon kind,
+about 5 and 8-10 ms on the AMD EPYC kind), and a paired difference of two calls carries that
 variation twice; the "less the driver's time" rows subtract the time the driver itself spent in
-``drive`` on each call (measured inside the driver process), so they read the proxy's own cost.
-The goal is judged on the plain paired rows.
+``drive`` on each call (measured inside the driver process), so they read the hop's own cost,
+and "ECO proxy - bare forwarder" reads ECO's. The goal is judged on the plain paired rows. A
+line after the table also gives each path's p99 less the direct p99 (two distributions'
+quantiles, which is what "p99 through the proxy against direct" can also mean; it is not an
+overhead any one call had, and it can be negative).
+
+The header gives the host's steal time over the timed calls (``/proc/stat``: the share of CPU
+time the hypervisor gave to other guests while this VM wanted it). On a shared 2-core VM the
+host stretches a fixed 5 ms of CPU work to 7-15 ms at the p99 after an idle gap
+(``bench/host_jitter.py``; bench/RESULTS.md, "The floor of a hop on this kind"), which a paired
+p99 of two calls, each with the driver's work in it, reads as overhead; the bare forwarder's row
+shows how much of the goal that leaves.
 """
 
 import argparse
@@ -31,6 +45,7 @@ import sys
 import time
 
 import numpy as np
+from _host import cpu_times, shares
 
 GOAL_P99_MS = 5.0  # issue 17: p99 overhead per drive call on 2 cores
 STEP_US = 100_000  # 10 Hz egomotion and drive calls
@@ -93,6 +108,33 @@ def _driver_process(samples: int, ports, stop, drive_ms) -> None:
         stop.wait()
 
 
+def _bare_process(upstream: int, ports, stop) -> None:
+    """The lean baseline: relay every unary call's bytes to `upstream`, nothing else; jax-free."""
+    from concurrent import futures
+
+    import grpc
+    from carla_driver_interface.protocol import channel_options
+
+    channel = grpc.insecure_channel(f"127.0.0.1:{upstream}", options=channel_options())
+
+    class Forward(grpc.GenericRpcHandler):
+        def service(self, details):
+            call = channel.unary_unary(details.method)  # no (de)serializer: bytes both ways
+            return grpc.unary_unary_rpc_method_handler(
+                lambda request, context: call(request, timeout=context.time_remaining())
+            )
+
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=8), handlers=[Forward()], options=channel_options()
+    )
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    ports.put(port)
+    stop.wait()
+    channel.close()
+    server.stop(0)
+
+
 def _proxy_process(upstream: int, ports, stop) -> None:
     from eco_jax import cli
 
@@ -127,7 +169,15 @@ def _run(calls: int, samples: int):
     proxies = ctx.Process(target=_proxy_process, args=(driver_port, ports, stop), daemon=True)
     proxies.start()
     eco_port, dry_port, warm = ports.get(timeout=600)
-    paths = {"direct": driver_port, "dry-run proxy": dry_port, "ECO proxy": eco_port}
+    bare = ctx.Process(target=_bare_process, args=(driver_port, ports, stop), daemon=True)
+    bare.start()
+    bare_port = ports.get(timeout=120)
+    paths = {
+        "direct": driver_port,
+        "bare forwarder": bare_port,
+        "dry-run proxy": dry_port,
+        "ECO proxy": eco_port,
+    }
     stubs = {
         name: EgodriverServiceStub(
             grpc.insecure_channel(f"127.0.0.1:{port}", options=channel_options())
@@ -143,10 +193,12 @@ def _run(calls: int, samples: int):
             )
         warmup = 20  # untimed: the history fills, the last shapes compile
         for k in range(warmup + calls):
+            if k == warmup:
+                cpu0 = cpu_times()
             now = k * STEP_US
             q = _arc(np.array([now * 1e-6]))[0]
             pose = Pose.from_xyz_yaw(q[0], q[1], 0.0, q[2]).to_proto_at_time(now)
-            order = list(stubs)[k % 3 :] + list(stubs)[: k % 3]
+            order = list(stubs)[k % len(stubs) :] + list(stubs)[: k % len(stubs)]
             answers = {}
             for name in order:
                 ego = egodriver_pb2.RolloutEgoTrajectory(session_uuid=name)
@@ -160,9 +212,12 @@ def _run(calls: int, samples: int):
             a, b = answers["direct"].trajectory, answers["ECO proxy"].trajectory
             refined += k >= warmup and a != b
             assert answers["dry-run proxy"].trajectory == a
+            assert answers["bare forwarder"].trajectory == a
+        cpu1 = cpu_times()
     finally:
         stop.set()
         proxies.join(10)
+        bare.join(10)
         driver.join(10)
     own = {}
     while True:  # the driver's drive() times, by (session, time)
@@ -173,7 +228,8 @@ def _run(calls: int, samples: int):
         own[uuid, now] = ms
     steps = [k * STEP_US for k in range(warmup, warmup + calls)]
     drv = {name: np.array([own.get((name, t), np.nan) for t in steps]) for name in paths}
-    return {name: np.array(ts) for name, ts in times.items()}, drv, warm, refined
+    steal = shares(cpu0, cpu1)[0]  # NaN for a run shorter than the counters can resolve
+    return {name: np.array(ts) for name, ts in times.items()}, drv, warm, refined, steal
 
 
 def _row(label: str, ms: np.ndarray, overhead: bool = True) -> None:
@@ -199,7 +255,7 @@ def main() -> None:
     args = parser.parse_args()
     calls = 60 if args.quick else args.calls
     load0 = os.getloadavg()[0]
-    times, drv, warm, refined = _run(calls, args.samples)
+    times, drv, warm, refined, steal = _run(calls, args.samples)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     import grpc
     import jax
@@ -212,25 +268,40 @@ def main() -> None:
     print(
         f"# {calls} timed calls a path after 20 untimed; 1 + {args.samples} trajectories of 31 "
         f"poses (0.1 s to 3 s) a drive; ECO refined {refined} of {calls} plans; proxy warm-up "
-        f"{warm:.1f} s"
+        f"{warm:.1f} s; host steal time {steal:.1f} % of CPU time over the timed calls"
     )
     print(f"| path | calls | p50 ms | p99 ms | max ms | over {GOAL_P99_MS:.0f} ms |")
     print("|---|---|---|---|---|---|")
     for name, ts in times.items():
         _row(name, ts, overhead=False)
-    for name in ("dry-run proxy", "ECO proxy"):
+    hops = ("bare forwarder", "dry-run proxy", "ECO proxy")
+    for name in hops:
         _row(f"overhead, {name} - direct (paired)", times[name] - times["direct"])
-    for name in ("dry-run proxy", "ECO proxy"):
+    for name in hops:
         d = (times[name] - drv[name]) - (times["direct"] - drv["direct"])
         _row(f"overhead less the driver's drive() time, {name}", d)
+    d = (times["ECO proxy"] - drv["ECO proxy"]) - (times["bare forwarder"] - drv["bare forwarder"])
+    _row("ECO proxy - bare forwarder, less the driver's time (ECO's own cost)", d)
     own = np.concatenate(list(drv.values()))
     print(
         f"# the driver's own drive(): p50 {np.nanpercentile(own, 50):.2f} ms, p99 "
         f"{np.nanpercentile(own, 99):.2f} ms"
     )
     p99 = np.percentile(times["ECO proxy"] - times["direct"], 99)
+    floor = np.percentile(times["bare forwarder"] - times["direct"], 99)
+    tails = {
+        name: np.percentile(times[name], 99) - np.percentile(times["direct"], 99) for name in hops
+    }
+    print(
+        "# the p99 through each path less the direct p99 (quantiles of the two distributions, "
+        "not of the paired difference): "
+        + ", ".join(f"{name} {d:+.2f} ms" for name, d in tails.items())
+    )
     verdict = "met" if p99 <= GOAL_P99_MS else "NOT met"
-    print(f"# goal p99 overhead <= {GOAL_P99_MS:.0f} ms on 2 cores: {verdict} ({p99:.2f} ms)")
+    print(
+        f"# goal p99 overhead <= {GOAL_P99_MS:.0f} ms on 2 cores: {verdict} ({p99:.2f} ms; "
+        f"the bare forwarder alone {floor:.2f} ms)"
+    )
     sys.stdout.flush()
 
 
