@@ -1,11 +1,25 @@
-"""The host's share of this VM's CPUs: steal and idle time from ``/proc/stat`` (jax-free).
+"""The host the benches run on: the CPU's name, and the share of this VM's CPUs the host gave it
+(steal and idle time from ``/proc/stat``); jax-free.
 
 Steal is the time a virtual CPU wanted to run and the hypervisor ran another guest instead. On
 the shared 2-core VMs this project runs on it stretches fixed CPU work (bench/RESULTS.md, "The
 floor of a hop on this kind"), so the benches that judge a wall-clock goal print it beside it.
 """
 
+import platform
 from typing import NamedTuple
+
+
+def cpu_model() -> str:
+    """The CPU's model name as ``/proc/cpuinfo`` gives it (what every bench table names)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
 
 
 class CpuTimes(NamedTuple):

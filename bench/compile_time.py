@@ -55,6 +55,7 @@ def cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
 
     sys.path.insert(0, str(HERE))
     import refine_throughput as rt
+    from _host import cpu_times, shares
 
     import eco_jax as eco
     from eco_jax.metrics.deficit import limits_preset
@@ -72,8 +73,6 @@ def cell(solver: str, n: int, dtype: str, b: int, emitter: str) -> dict:
     traced = refine_mod._solve_batch.trace(*args, **static)
     t1 = time.perf_counter()
     lowered = traced.lower()
-    from _host import cpu_times, shares
-
     t2, c2, h2 = time.perf_counter(), time.process_time(), cpu_times()
     compiled = lowered.compile(compiler_options=EMITTERS[emitter] or None)
     t3, c3, h3 = time.perf_counter(), time.process_time(), cpu_times()

@@ -32,7 +32,7 @@ import threading
 import time
 
 import numpy as np
-from _host import cpu_times, shares
+from _host import cpu_model, cpu_times, shares
 
 WORK_MS = 5.0
 
@@ -189,17 +189,9 @@ def main() -> int:
     p.add_argument("--quick", action="store_true", help="60 repetitions a row (CI smoke)")
     args = p.parse_args()
     reps = 60 if args.quick else args.reps
-    cpu = "unknown CPU"
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     loops = _calibrate(WORK_MS)
     print(
-        f"# host jitter, {datetime.date.today()}: {cpu}, {os.cpu_count()} cores, Python "
+        f"# host jitter, {datetime.date.today()}: {cpu_model()}, {os.cpu_count()} cores, Python "
         f"{platform.python_version()}, load average {os.getloadavg()[0]:.1f} at start; fixed "
         f"work = {loops} loop iterations (about {WORK_MS:.0f} ms), {reps} timed a row"
     )

@@ -38,6 +38,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _roofline  # noqa: E402
 import _scipy_reference  # noqa: E402
+from _host import cpu_model  # noqa: E402
 
 import eco_jax as eco  # noqa: E402
 from eco_jax import emulate  # noqa: E402
@@ -167,14 +168,7 @@ def moving(plans, hist, mask, dt=0.5, speed=1.0):
 
 
 def machine() -> str:
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    model = cpu_model()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     from eco_jax import runtime
 

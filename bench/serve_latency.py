@@ -40,26 +40,14 @@ import multiprocessing as mp
 import os
 import platform
 import queue
-import subprocess
 import sys
 import time
 
 import numpy as np
-from _host import cpu_times, shares
+from _host import cpu_model, cpu_times, shares
 
 GOAL_P99_MS = 5.0  # issue 17: p99 overhead per drive call on 2 cores
 STEP_US = 100_000  # 10 Hz egomotion and drive calls
-
-
-def _cpu() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _arc(t: np.ndarray) -> np.ndarray:
@@ -261,7 +249,7 @@ def main() -> None:
     import jax
 
     print(
-        f"# eco_jax AlpaSim proxy overhead per drive call, {datetime.date.today()}: {_cpu()}, "
+        f"# eco_jax AlpaSim proxy overhead per drive call, {datetime.date.today()}: {cpu_model()}, "
         f"{cores} cores, Python {platform.python_version()}, jax {jax.__version__}, grpcio "
         f"{grpc.__version__}, load average {load0:.1f} -> {os.getloadavg()[0]:.1f}"
     )
