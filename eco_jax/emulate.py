@@ -26,6 +26,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import _linalg
 from ._types import Array, Float
 from .trajectory import headings_from_positions
 
@@ -51,7 +52,7 @@ def _envelope(n: int, endpoint_fraction, dtype) -> Float[Array, "N"]:
 def _gp_factor(n: int, length_scale, dtype) -> Float[Array, "N N"]:
     i = jnp.arange(n, dtype=dtype)
     k = jnp.exp(-((i[:, None] - i[None, :]) ** 2) / (2.0 * length_scale**2))
-    return jnp.linalg.cholesky(k + 1e-6 * jnp.eye(n, dtype=dtype))
+    return _linalg.cholesky(k + 1e-6 * jnp.eye(n, dtype=dtype))
 
 
 def emulate_plans(

@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from . import _linalg
 from ._types import Array, Bool, Float
 from .control import bicycle
 from .frames import from_ego, to_ego
@@ -147,7 +148,7 @@ def local_polynomial(
         v = t[:, None] ** jnp.arange(order + 1, dtype=z.dtype)[None, :]
         a = v.T @ (w[:, None] * v)
         b = v.T @ (w[:, None] * z[idx])
-        return jnp.linalg.solve(a, b)[0]
+        return _linalg.solve(a, b)[0]
 
     return jax.vmap(one)(rows)
 
@@ -254,7 +255,7 @@ def _spline_solve(mats, y, data_w, constrained, mu):
     rhs = jnp.concatenate(
         [2.0 * g.T @ (data_w[:, None] * y), jnp.where(constrained[:, None], y, 0.0)]
     )
-    coef = basis @ jnp.linalg.solve(kkt, rhs)[: basis.shape[1]]
+    coef = basis @ _linalg.solve(kkt, rhs)[: basis.shape[1]]
     res = jnp.sum(data_w[:, None] * (val @ coef - y) ** 2)
     return coef, res
 
@@ -468,7 +469,7 @@ def bicycle_rollout(
         jac = jax.jacfwd(residual)(params)
         g = jac.T @ r
         h = jac.T @ jac
-        step = -jnp.linalg.solve(h + damping * jnp.diag(jnp.diag(h) + 1e-9), g)
+        step = -_linalg.solve(h + damping * jnp.diag(jnp.diag(h) + 1e-9), g)
         new = params + step
         better = jnp.sum(residual(new) ** 2) < jnp.sum(r**2)
         params = jnp.where(better, new, params)

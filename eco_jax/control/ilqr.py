@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from .. import _linalg
 from .._types import Array, Bool, Float, Int, Scalar
 from ..trajectory import as_poses, wrap
 from . import bicycle
@@ -176,7 +177,7 @@ def _backward(it: _Iterate, reference, params):
     def body(carry, xs):
         p, rho = carry
         a, b, u, e = xs
-        inv = jnp.linalg.inv(r + rt + b.T @ p @ b)
+        inv = _linalg.inv(r + rt + b.T @ p @ b)
         k = -inv @ b.T @ p @ a
         kappa = -inv @ (r @ u + b.T @ rho)
         acl = a + b @ k

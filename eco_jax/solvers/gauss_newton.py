@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .. import cost
+from .. import _linalg, cost
 from .._types import Array, Bool, Float, Int
 from ..boundary import Problem, apply_pins
 from ..trajectory import triple_mask, wrap
@@ -353,8 +353,7 @@ def update(
         curv = _turn_curvature(x, problem, weights, turn)
         hess = hess + jnp.where(state.exact, curv, jnp.zeros_like(curv))
     a = hess + jnp.diag(state.damping * scale)
-    chol = jnp.linalg.cholesky(a)
-    d = jax.scipy.linalg.cho_solve((chol, True), -state.grad)
+    d = _linalg.cho_solve(_linalg.cholesky(a), -state.grad)
     xt = x.ravel() + d
     resid_t, value_t, grad_t, hess_t = _linearize(
         xt, x.shape, problem, weights, config.hessian, state.fixed, turn
@@ -450,7 +449,7 @@ def relaxed_start(
 
     hess = jax.hessian(quadratic)(u0)
     grad = jax.grad(quadratic)(u0)
-    up = u0 - jnp.linalg.solve(hess, grad)
+    up = u0 - _linalg.solve(hess, grad)
     ok = jnp.all(jnp.isfinite(up))
     return x0.at[:, 2].set(jnp.where(ok, up, x0[:, 2]))
 
@@ -545,7 +544,7 @@ def solve(
 
         def tangent_solve(g, y):
             h = jax.jacfwd(g)(y)  # g is linear: its Jacobian is the exact Hessian
-            flat = jnp.linalg.solve(h.reshape(y.size, y.size), y.ravel())
+            flat = _linalg.solve(h.reshape(y.size, y.size), y.ravel())
             return flat.reshape(y.shape)
 
         x, aux = lax.custom_root(

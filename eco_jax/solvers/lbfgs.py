@@ -51,8 +51,9 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 
-from .. import cost
+from .. import _linalg, cost
 from .._types import Array, Float
 from ..boundary import Problem, apply_pins
 from ..trajectory import wrap
@@ -62,9 +63,23 @@ from .gauss_newton import GaussNewtonConfig, start_score
 from .lm_lanes_headings import heading_factor, heading_hessian, relaxed_headings, solve_headings
 from .lm_lanes_problem import lane_problems
 
-with warnings.catch_warnings():
-    warnings.filterwarnings("ignore", message="JAXopt is no longer maintained")
-    import jaxopt
+
+def _dense_solve(matvec, b):
+    """x with A x = b for the linear map `matvec` (jaxopt's ``solve`` protocol), A formed
+    densely and solved by ``_linalg.solve`` (jaxopt's ``solve_lu`` calls LAPACK, which can
+    block XLA's CPU pool: ``eco_jax._linalg``)."""
+    flat, unravel = ravel_pytree(b)
+    a = jax.jacfwd(lambda v: ravel_pytree(matvec(unravel(v)))[0])(flat)
+    return unravel(_linalg.solve(a, flat))
+
+
+def _jaxopt():
+    """jaxopt, imported on first use: it imports scipy.optimize, about 0.5-1 s of every
+    ``import eco_jax`` otherwise, for a backend that is not the default."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="JAXopt is no longer maintained")
+        import jaxopt
+    return jaxopt
 
 
 METRICS = ("quadratic", "gauss_newton", "none")
@@ -169,7 +184,7 @@ def _run(u0, m, problem, weights, *, config, tol, turn):
         return u0, (value, grad, jnp.zeros((), jnp.int32))
 
     def iterate(_):
-        solver = jaxopt.LBFGS(
+        solver = _jaxopt().LBFGS(
             fun=fun,
             maxiter=config.maxiter,
             tol=tol,
@@ -227,8 +242,8 @@ def solve(
     # a floor on the metric's spectrum: H is singular where nothing holds a free row (w_d = 0
     # with a free end and no history); sqrt(eps) of its scale leaves the whitening intact
     floor = jnp.sqrt(jnp.finfo(x0.dtype).eps) * (1.0 + jnp.max(jnp.diag(hess)))
-    chol = jnp.linalg.cholesky(hess + floor * eye)
-    m = jax.scipy.linalg.solve_triangular(chol, eye, lower=True).T
+    chol = _linalg.cholesky(hess + floor * eye)
+    m = _linalg.solve_lower(chol, eye).T
     m, chol = sg(m), sg(chol)
 
     def run(u0, m, problem, weights):
@@ -240,9 +255,7 @@ def solve(
         def optimality(u, m, problem, weights):
             return grad(u, m, problem, weights)
 
-        run = jaxopt.implicit_diff.custom_root(
-            optimality, has_aux=True, solve=jaxopt.linear_solve.solve_lu
-        )(run)
+        run = _jaxopt().implicit_diff.custom_root(optimality, has_aux=True, solve=_dense_solve)(run)
     u, (value, grad_u, steps) = run(chol.T @ start.ravel(), m, problem, weights)
     x = apply_pins((m @ u).reshape(n, 3), problem)
     grad_x = chol @ grad_u  # grad_u F = M^T grad_x f = L^-1 grad_x f

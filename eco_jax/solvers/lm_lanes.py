@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from .. import cost
+from .. import _linalg, cost
 from .._types import Array, Bool, Float, Int
 from ..boundary import Problem, apply_pins
 from ._result import SolverResult, default_tol
@@ -419,7 +419,7 @@ def _implicit_jvp(turn, primals, tangents):
 
         _, rhs = jax.jvp(grad, (p, w), (dp, dw))
         h = jax.hessian(objective)(x, p, w).reshape(x.size, x.size)
-        return (-jnp.linalg.solve(h, rhs.ravel())).reshape(x.shape)
+        return (-_linalg.solve(h, rhs.ravel())).reshape(x.shape)
 
     return x, jax.vmap(one)(x, problems, weights, d_problems, d_weights)
 
