@@ -95,10 +95,10 @@ def _solve_one(ref, history, history_mask, weights, dt, *, boundary, config, tur
     return _finish(ref, problem, weights, res, turn)
 
 
-def _solve_queue(ref, hist, mask, w, dt, *, boundary, config, turn):
+def _solve_queue(ref, hist, mask, w, dt, *, boundary, config, turn, count=None):
     """LM over the whole batch on batch-last lanes, as a work queue (``solvers.lm_lanes``)."""
     problems = jax.vmap(lambda r, h, m: make_problem(r, h, m, boundary, dt=dt))(ref, hist, mask)
-    res = lm_lanes.solve_batch(ref, problems, w, config, turn=turn)
+    res = lm_lanes.solve_batch(ref, problems, w, config, turn=turn, count=count)
     return jax.vmap(functools.partial(_finish, turn=turn))(ref, problems, w, res)
 
 
@@ -333,18 +333,89 @@ def _solve_args(plans, history, history_mask, weights, dtype, dt, limits) -> tup
     return plans, history, xp.asarray(history_mask, bool), w, dt, lim
 
 
+# Flat batch sizes that ``refine`` compiles for: a call of B plans runs in the smallest bucket
+# >= B (padding rows are zero plans, and on the LM work queue they never take a lane: ``count``),
+# a larger batch in chunks of the largest. A process so compiles at most len(BUCKETS) programs
+# per (N, K, plan columns, dtype, options), whatever batch sizes it sees; a bucket costs memory
+# and the padding's share of the vectorised set-up, not solve time (bench/cold_start.py).
+BUCKETS = (1, 8, 64, 512, 4096)
+
+
+def bucket(b: int) -> int:
+    """The compiled batch size a flat batch of `b` plans runs in (``BUCKETS``)."""
+    return next((size for size in BUCKETS if b <= size), BUCKETS[-1])
+
+
+class _Flat(NamedTuple):
+    """``_solve_batch``'s per-plan arguments, batch flattened to (B, ...), host arrays."""
+
+    plans: np.ndarray  # (B, N, D)
+    history: np.ndarray  # (B, K, 3)
+    history_mask: np.ndarray  # (B, K)
+    weights: cost.Weights  # each (B,)
+
+
+def _flat(plans, history, history_mask, weights) -> _Flat:
+    batch, k = plans.shape[:-2], history.shape[-2]
+    b = math.prod(batch)
+    return _Flat(
+        np.asarray(plans).reshape((b,) + plans.shape[-2:]),
+        np.broadcast_to(np.asarray(history), batch + (k, 3)).reshape(b, k, 3),
+        np.broadcast_to(np.asarray(history_mask), batch + (k,)).reshape(b, k),
+        cost.Weights(*(np.broadcast_to(np.asarray(v), batch).reshape(b) for v in weights)),
+    )
+
+
+def _padded(flat: _Flat, start: int, size: int) -> _Flat:
+    """Rows start .. start + size of `flat`, zero rows past its end (a zero plan with a zero
+    history is its own optimum: every term and its gradient vanish)."""
+
+    def rows(a):
+        part = a[start : start + size]
+        pad = np.zeros((size - len(part),) + a.shape[1:], a.dtype)
+        return np.concatenate([part, pad]) if len(pad) else part
+
+    return _Flat(*(rows(a) for a in flat[:3]), cost.Weights(*(rows(v) for v in flat.weights)))
+
+
+def solve_bucketed(flat: _Flat, solve) -> RefineResult:
+    """Run `flat` (B plans) in bucket-sized chunks: ``solve(chunk, count)`` solves one padded
+    chunk (a compiled ``_solve_batch``); returns the B rows of its results, host arrays."""
+    b = len(flat.plans)
+    size = bucket(b)
+    parts = []
+    for start in range(0, max(b, 1), size):
+        count = min(size, b - start)
+        out = solve(_padded(flat, start, size), np.asarray(count, np.int32))
+        parts.append([np.asarray(a)[:count] for a in out])
+    return RefineResult(*(np.concatenate(p) if len(parts) > 1 else p[0] for p in zip(*parts)))
+
+
 def _refine(
     plans, history, history_mask, weights, boundary, config, dtype, dt, turn, guard, limits
 ) -> RefineResult:
     args = _solve_args(plans, history, history_mask, weights, dtype, dt, limits)
-    return _solve_batch(*args, boundary, config, turn, guard)
+    statics = (boundary, config, turn, guard)
+    if _is_traced(*jax.tree.leaves(args)):  # inside the caller's trace: its shapes
+        return _solve_batch(*args, *statics)
+    batch = args[0].shape[:-2]
+
+    def solve(chunk, count):
+        return _solve_batch(*chunk, *args[4:], *statics, count=count)
+
+    out = solve_bucketed(_flat(*args[:4]), solve)
+    out = RefineResult(*(a.reshape(batch + a.shape[1:]) for a in out))
+    return out if isinstance(plans, np.ndarray) else RefineResult(*map(jnp.asarray, out))
 
 
 @jax.jit(static_argnames=("boundary", "config", "turn", "guard"))
 def _solve_batch(
-    plans, history, history_mask, weights, dt, limits, boundary, config, turn, guard
+    plans, history, history_mask, weights, dt, limits, boundary, config, turn, guard, count=None
 ) -> RefineResult:
     """Flatten the batch, solve every plan, restore the batch shape: one compiled call.
+
+    `count` (an int32 scalar, or None for all) is how many leading plans of the flat batch are
+    real: on the LM work queue the rest never take a lane (``refine``'s bucket padding).
 
     Batching (measured, bench/RESULTS.md): on a 2-core CPU, vmap of a while-loop solver runs
     every plan to the slowest plan's iteration count; lax.map over small vmapped chunks keeps
@@ -366,7 +437,9 @@ def _solve_batch(
     lanes = lm and config.loop == "while" and config.hessian in ("gauss_newton", "hybrid")
     lanes = lanes and turn in LANE_TURNS
     if lanes and b >= QUEUE_MIN_BATCH:
-        out = _solve_queue(ref, hist, mask, w, dt, boundary=boundary, config=config, turn=turn)
+        out = _solve_queue(
+            ref, hist, mask, w, dt, boundary=boundary, config=config, turn=turn, count=count
+        )
     elif isinstance(config, lbfgs.LbfgsConfig):
         out = _solve_lbfgs(ref, hist, mask, w, dt, boundary=boundary, config=config, turn=turn)
     else:

@@ -8,7 +8,8 @@ bookkeeping is a fixed cost per call. ``Refiner`` does it once:
     out = r(plans, history, history_mask)  # a shape check, a finiteness check, one call
 
 The result is ``refine``'s, bit for bit: the same jitted program (``refine._solve_batch``) is
-lowered and compiled for the given shapes, dtype and options, and called directly.
+lowered and compiled for the batch's bucket (``refine.BUCKETS``), dtype and options, and called
+directly.
 """
 
 import numpy as np
@@ -20,11 +21,15 @@ from .metrics.deficit import Limits, limits_preset
 from .refine import (
     RefineResult,
     _first_bad,
+    _flat,
+    _padded,
     _solve_batch,
     _solver_config,
     _validate,
+    bucket,
     check_guard,
     precision,
+    solve_bucketed,
 )
 from .trajectory import DEFAULT_DT
 
@@ -90,18 +95,18 @@ class Refiner:
         self._limits = Limits(*(np.asarray(v, self._np_dtype) for v in limits_preset(limits)))
         self._ones = np.ones(self.batch + (k,), bool)
         self._zeros = np.zeros(self.history_shape, self._np_dtype)
+        flat = _flat(probe, self._zeros, self._ones, self._weights)
+        chunk = _padded(flat, 0, bucket(len(flat.plans)))  # refine's program for this batch
         with precision(self.dtype):
             self._compiled = _solve_batch.lower(
-                probe,
-                self._zeros,
-                self._ones,
-                self._weights,
+                *chunk,
                 self._dt,
                 self._limits,
                 boundary=self._boundary,
                 config=self._config,
                 turn=self._turn,
                 guard=self._guard,
+                count=np.asarray(0, np.int32),
             ).compile()
 
     def _cast_weights(self, weights) -> cost.Weights:
@@ -158,5 +163,8 @@ class Refiner:
             _validate(p, None, None, weights, 1.0)
             w = self._cast_weights(weights)
         with precision(self.dtype):
-            out = self._compiled(p, h, m, w, self._dt, self._limits)
-        return RefineResult(*(np.asarray(a) for a in out))
+            out = solve_bucketed(
+                _flat(p, h, m, w),
+                lambda chunk, count: self._compiled(*chunk, self._dt, self._limits, count=count),
+            )
+        return RefineResult(*(a.reshape(self.batch + a.shape[1:]) for a in out))

@@ -353,3 +353,62 @@ def test_scaled_turn_matches_or_beats_scipy_on_real_logs(x64):
     np.testing.assert_allclose(res.objective, ours, rtol=1e-9, atol=1e-12)
     ok = ours <= theirs * (1 + 1e-6) + 1e-12
     assert ok.mean() >= 0.99, (ok.mean(), np.sort(ours / theirs)[-5:])
+
+
+# ---- batch-size buckets (eco_jax issue 31): one compiled program per bucket, padding inert
+
+refine_module = __import__("importlib").import_module("eco_jax.refine")
+
+
+def test_bucket_sizes():
+    assert [refine_module.bucket(b) for b in (0, 1, 2, 8, 9, 64, 65, 4096, 4097, 10**6)] == [
+        1, 1, 8, 8, 64, 64, 512, 4096, 4096, 4096,
+    ]  # fmt: skip
+    assert refine_module.BUCKETS == tuple(sorted(refine_module.BUCKETS))
+
+
+def test_batch_sizes_share_their_buckets_program(real, monkeypatch):
+    """B = 1..20 with buckets (1, 4, 16): three programs, not twenty; every plan's result is
+    the one it gets alone in its bucket (the same program: bit for bit), padding rows never
+    reach the output, and B = 20 runs as two chunks of 16 (the last one padded)."""
+    plans, h, m, _ = real
+    monkeypatch.setattr(refine_module, "BUCKETS", (1, 4, 16))
+    refine_module._solve_batch.clear_cache()
+    try:
+        results = {b: eco.refine(plans[:b], h[:b], m[:b]) for b in range(1, 21)}
+        assert refine_module._solve_batch._cache_size() == 3
+    finally:
+        refine_module._solve_batch.clear_cache()
+    alone16 = eco.refine(plans[16:20], h[16:20], m[16:20])  # bucket 4 program
+    for b, res in results.items():
+        assert res.plan.shape == plans[:b].shape and res.status.shape == (b,)
+        want = results[16] if b <= 16 else results[20]
+        size = refine_module.bucket(b)
+        for name in ("poses", "objective", "iterations", "status", "converged"):
+            got, ref = getattr(res, name), getattr(want, name)[:b]
+            if size == 16 or b > 16:
+                np.testing.assert_array_equal(got[:16], ref[:16], err_msg=f"{name}, B = {b}")
+            else:  # another bucket's program: the same answer to round-off
+                np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9, err_msg=name)
+    np.testing.assert_allclose(results[20].poses[16:], alone16.poses, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(results[20].iterations[16:], alone16.iterations)
+
+
+def test_padding_never_takes_a_lane(x64):
+    """solve_lanes(count=c): jobs from c on keep their starts and zero steps, and the first c
+    are solved exactly as without padding (the same program, bit for bit)."""
+    from eco_jax.solvers import lm_lanes
+
+    plans, h, m, _ = helpers.real_plans(limit=12, seed=3)
+    ref = jnp.asarray(plans)
+    problems = jax.vmap(lambda r, hh, mm: boundary.make_problem(r, hh, mm, eco.Boundary()))(
+        ref, jnp.asarray(h), jnp.asarray(m)
+    )
+    w = eco.Weights(*(jnp.full(12, v) for v in eco.Weights()))
+    config = eco.GaussNewtonConfig()
+    run = jax.jit(lambda c: lm_lanes.solve_batch(ref, problems, w, config, lanes=4, count=c))
+    full, part = run(jnp.int32(12)), run(jnp.int32(7))
+    np.testing.assert_array_equal(part.x[:7], full.x[:7])
+    np.testing.assert_array_equal(part.num_steps[:7], full.num_steps[:7])
+    assert np.all(np.asarray(part.num_steps[7:]) == 0) and np.all(full.num_steps[7:] > 0)
+    np.testing.assert_array_equal(part.x[7:, :, :2], ref[7:, :, :2])  # the starts (pinned too)

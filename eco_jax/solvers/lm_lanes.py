@@ -280,6 +280,7 @@ def solve_lanes(
     *,
     turn: str = "paper",
     refill: int | None = None,
+    count: Int[Array, ""] | None = None,
 ) -> LaneResult:
     """Run LM job by job on `lanes` lanes: job j solves problem ``lp[..., j]`` from
     ``starts[..., j]`` (C = 3 poses, or C = 2 positions with the headings solved apart).
@@ -310,6 +311,9 @@ def solve_lanes(
         turn: the turn-penalty variant (static).
         refill: lanes that may take a job per trip (static). Default: float32 a quarter of
             the lanes (``REFILL_SHARE``), at least 1; float64 every lane (`lanes`).
+        count: how many leading jobs to run (an int32 scalar, traced), None for all J; the
+            others keep their starts and zero value, steps and flags (padding that never
+            takes a lane).
 
     Returns:
         LaneResult per job.
@@ -343,7 +347,8 @@ def solve_lanes(
         num_steps=jnp.zeros((total,), jnp.int32),
         converged=jnp.zeros((total,), bool),
     )
-    lane_job = jnp.arange(lanes)
+    jobs_run = total if count is None else count
+    lane_job = jnp.where(jnp.arange(lanes) < jobs_run, jnp.arange(lanes), total)
     first = _take(jobs, lane_job)
     narrow = refill < lanes
     carry = (out, lane_job, first, fresh(lanes), jnp.asarray(lanes))
@@ -377,7 +382,7 @@ def solve_lanes(
         keep = (x, prob, lin), state
         if not narrow:  # a job gathered for every lane, selected where the lane takes it
             new_job = nxt + jnp.cumsum(fin) - 1
-            take = fin & (new_job < total)
+            take = fin & (new_job < jobs_run)
             lane_job = jnp.where(fin, jnp.where(take, new_job, total), lane_job)
             new = _take(jobs, new_job), fresh(lanes)
             (x, prob, lin), state = jax.tree.map(lambda n, k: jnp.where(take, n, k), new, keep)
@@ -387,8 +392,8 @@ def solve_lanes(
         # (its iterations meanwhile are discarded: its result is already written)
         rank = jnp.cumsum(fin) - 1  # the finished lanes in lane order
         new_job = nxt + rank
-        take = fin & (rank < refill) & (new_job < total)
-        lane_job = jnp.where(take, new_job, jnp.where(fin & (new_job >= total), total, lane_job))
+        take = fin & (rank < refill) & (new_job < jobs_run)
+        lane_job = jnp.where(take, new_job, jnp.where(fin & (new_job >= jobs_run), total, lane_job))
         slots = jnp.nonzero(take, size=refill, fill_value=lanes)[0]  # slot i takes job nxt + i
         new = _take(jobs, nxt + jnp.arange(refill)), fresh(refill)
         (x, prob, lin), state = jax.tree.map(
@@ -433,6 +438,7 @@ def solve_batch(
     lanes: int | None = None,
     *,
     turn: str = "paper",
+    count: Int[Array, ""] | None = None,
 ) -> SolverResult:
     """Minimise ``cost.solver_objective`` for every plan of a batch (results as
     ``vmap(gauss_newton.solve)``), on ``lanes`` batch-last lanes.
@@ -452,6 +458,7 @@ def solve_batch(
         lanes: jobs advanced together (default min(LANES, max(MIN_LANES, B // 16))).
         turn: the turn-penalty variant of the objective (``cost.TURNS``, static; "scaled"
             reads ``problems.dt``). The heading terms do not depend on it.
+        count: plans to solve on the lanes (the first `count`; int32 scalar), None for all.
 
     Returns:
         SolverResult with leading dim B; ``num_steps`` counts the position LM iterations;
@@ -472,7 +479,7 @@ def solve_batch(
         pick = start_score(other.value, other.converged) < start_score(head.value, head.converged)
         head = jax.tree.map(lambda a, o: jnp.where(pick, o, a), head, other)
     lp_p = lp._replace(ref=lp.ref[:2], anchor=lp.anchor[:2], offset=head.value)
-    out = solve_lanes(starts[:2], lp_p, config, lanes, turn=turn)
+    out = solve_lanes(starts[:2], lp_p, config, lanes, turn=turn, count=count)
     x = jnp.transpose(jnp.concatenate([out.x, head.theta[None]]), (2, 1, 0))
     if config.implicit_diff:
         x = _implicit(x, problems, weights, turn)
