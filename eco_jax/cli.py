@@ -11,29 +11,17 @@ import numpy as np
 
 from .policies import cli as policies_cli
 
-CACHE_MAX_BYTES = 2 << 30  # the CLI's compilation cache: 2 GiB, least recently used go first
-
 
 def _setup_jax(dtype: str) -> None:
-    """x64 as asked, and jax's persistent compilation cache for the CLI: a second run of a
-    command loads its compiled programs from disk instead of compiling them again. The cache
-    lives in $ECO_JAX_CACHE (default ~/.cache/eco_jax/xla); ECO_JAX_CACHE=0 turns it off.
-
-    It is bounded (CACHE_MAX_BYTES, least recently used entries go first), and bounding it makes
-    jax lock the directory around every read and write (``filelock``, a dependency), so that
-    commands run side by side (a shell loop with ``&``, Ray workers on one host) never read an
-    entry another one is still writing."""
-    import os
-    from pathlib import Path
-
+    """x64 as asked, and jax's persistent compilation cache for the CLI
+    (``runtime.use_compilation_cache``: $ECO_JAX_CACHE, default ~/.cache/eco_jax/xla, "0" for
+    none): a second run of a command loads its compiled programs instead of compiling them."""
     import jax
 
+    from . import runtime
+
     jax.config.update("jax_enable_x64", dtype == "float64")
-    cache = os.environ.get("ECO_JAX_CACHE", str(Path.home() / ".cache" / "eco_jax" / "xla"))
-    if cache != "0":
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    runtime.use_compilation_cache()
 
 
 TURNS = ("paper", "scaled", "none")  # cost.TURNS (not imported: the parser loads no jax)

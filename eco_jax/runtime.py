@@ -51,10 +51,56 @@ import os
 import shlex
 
 ENV = "NPROC"  # the variable XLA's CPU client reads for its thread-pool size
+CACHE_ENV = "ECO_JAX_CACHE"  # use_compilation_cache's default directory; "0" turns it off
+CACHE_MAX_BYTES = 2 << 30  # the compilation cache's bound: 2 GiB, least recently used go first
+CACHE_MIN_COMPILE_S = 0.5  # programs that compile faster than this are not written
 FLAGS_ENV = "XLA_FLAGS"  # XLA's flags, read when the backend starts
 EXTRA_FLAG = "--xla_backend_extra_options"  # comma-separated key=value backend options
 LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"  # XLA's name; unset: 1024 bytes
 SMALL_LOOP_BYTES = 1 << 20  # the eco-jax commands' setting (module docstring)
+
+
+def default_cache_dir() -> str | None:
+    """``$ECO_JAX_CACHE`` (None when it is "0"), else ``~/.cache/eco_jax/xla``."""
+    from pathlib import Path
+
+    value = os.environ.get(CACHE_ENV, str(Path.home() / ".cache" / "eco_jax" / "xla"))
+    return None if value == "0" else value
+
+
+def use_compilation_cache(path: "str | os.PathLike | None" = None) -> str | None:
+    """Keep compiled programs on disk, so that the next process loads them instead of compiling.
+
+    jax's persistent compilation cache, process-wide: every jitted program of the process that
+    takes more than ``CACHE_MIN_COMPILE_S`` to compile is written to `path` and read back by
+    later processes (its key is the program, jax's version, the XLA flags and the CPU). ECO's
+    first ``refine`` in a process is mostly compilation (bench/cold_start.py), so a library
+    user who starts many short processes opts in once, at start-up:
+
+        from eco_jax import runtime
+        runtime.use_compilation_cache()          # ~/.cache/eco_jax/xla, or $ECO_JAX_CACHE
+
+    The ``eco-jax`` commands call it for their own processes. The cache is bounded
+    (``CACHE_MAX_BYTES``, least recently used entries go first), and bounding it makes jax lock
+    the directory around each read and write (``filelock``), so processes side by side never
+    read an entry another one is still writing.
+
+    Args:
+        path: the cache directory; None: ``default_cache_dir()`` (``$ECO_JAX_CACHE``, "0" for
+            no cache).
+
+    Returns:
+        The directory in use, or None when the cache is left off.
+    """
+    import jax
+
+    path = default_cache_dir() if path is None else os.fspath(path)
+    if path is None:
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return path
 
 
 def backend_started() -> bool:

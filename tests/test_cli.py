@@ -2,7 +2,7 @@
 
 import jax
 
-from eco_jax import cli
+from eco_jax import cli, runtime
 
 
 def test_setup_jax_points_the_compile_cache_at_eco_jax_cache(tmp_path, monkeypatch):
@@ -18,10 +18,10 @@ def test_setup_jax_points_the_compile_cache_at_eco_jax_cache(tmp_path, monkeypat
         cli._setup_jax("float64")
         assert jax.config.jax_compilation_cache_dir == str(tmp_path / "xla")
         assert jax.config.jax_enable_x64
-        assert jax.config.jax_compilation_cache_max_size == cli.CACHE_MAX_BYTES > 0
+        assert jax.config.jax_compilation_cache_max_size == runtime.CACHE_MAX_BYTES > 0
         from jax._src import lru_cache  # jax's cache class: bounded means locked
 
-        cache = lru_cache.LRUCache(str(tmp_path / "probe"), max_size=cli.CACHE_MAX_BYTES)
+        cache = lru_cache.LRUCache(str(tmp_path / "probe"), max_size=runtime.CACHE_MAX_BYTES)
         assert cache.eviction_enabled and (tmp_path / "probe").is_dir()
         jax.config.update("jax_compilation_cache_dir", None)
         monkeypatch.setenv("ECO_JAX_CACHE", "0")  # off: the setting is left alone
