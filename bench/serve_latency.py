@@ -128,7 +128,7 @@ def _proxy_process(upstream: int, ports, stop) -> None:
 
     # as the eco-jax program does: small loops as kernels, unless XLA_FLAGS sets a threshold
     # (...small_while_loop_byte_threshold=0 for XLA's default)
-    cli._own_process()
+    cli._own_process("serve")
     import jax
 
     jax.config.update("jax_enable_x64", True)  # as the CLI does

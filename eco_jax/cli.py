@@ -693,14 +693,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _own_process() -> None:
-    """Settings for a process that is the ``eco-jax`` program (not a Python caller's): ECO's
-    small while-loops compiled as one kernel each (``runtime.set_small_loop_bytes``; B = 1
-    refines about 1.5-2.9x faster, bench/RESULTS.md). A threshold already in ``XLA_FLAGS`` is
+# Commands whose own process gets ECO's small while-loops compiled as one kernel each
+# (``runtime.set_small_loop_bytes``): measured only for single-plan latency (B = 1 refines
+# 1.5-2.9x faster, bench/loop_kernels.py), so only the server, which refines one plan per
+# call, sets it; tests/test_commands.py runs every command with the settings it gets.
+SMALL_LOOP_COMMANDS = ("serve",)
+
+
+def _own_process(command: str) -> None:
+    """Settings for a process that is the ``eco-jax`` program (not a Python caller's): the
+    small-loop kernels for ``SMALL_LOOP_COMMANDS``. A threshold already in ``XLA_FLAGS`` is
     kept (``...byte_threshold=0`` turns it off)."""
     from . import runtime
 
-    if runtime.small_loop_bytes() is None:
+    if command in SMALL_LOOP_COMMANDS and runtime.small_loop_bytes() is None:
         runtime.set_small_loop_bytes(runtime.SMALL_LOOP_BYTES, strict=False)
 
 
@@ -709,7 +715,7 @@ def main(argv: list[str] | None = None) -> int:
     program's); ``main([...])`` from Python runs a command in the caller's process as it is."""
     args = build_parser().parse_args(argv)
     if argv is None:
-        _own_process()
+        _own_process(args.command)
     return args.func(args)
 
 

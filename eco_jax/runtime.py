@@ -41,8 +41,9 @@ single-plan refine pays some 1,300 thunk launches. Raising the threshold to
 
 Like the pool, the option is read once, when jax's backend starts, through ``XLA_FLAGS``
 (``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=N``), and it applies to
-every program of the process, so the library never sets it on its own; the ``eco-jax``
-commands do, for their own processes:
+every program of the process, so the library never sets it on its own; ``eco-jax serve``
+(single-plan latency, where it was measured) does, for its own process
+(``cli.SMALL_LOOP_COMMANDS``), and so may a user's latency-bound process:
 
     runtime.set_small_loop_bytes(runtime.SMALL_LOOP_BYTES)   # before the first jax computation
 """
@@ -57,7 +58,7 @@ CACHE_MIN_COMPILE_S = 0.5  # programs that compile faster than this are not writ
 FLAGS_ENV = "XLA_FLAGS"  # XLA's flags, read when the backend starts
 EXTRA_FLAG = "--xla_backend_extra_options"  # comma-separated key=value backend options
 LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"  # XLA's name; unset: 1024 bytes
-SMALL_LOOP_BYTES = 1 << 20  # the eco-jax commands' setting (module docstring)
+SMALL_LOOP_BYTES = 1 << 20  # eco-jax serve's setting (module docstring)
 
 
 def default_cache_dir() -> str | None:

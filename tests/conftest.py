@@ -23,10 +23,10 @@ def pytest_addoption(parser):
     parser.addoption("--dtype", default="float64", choices=("float32", "float64"))
     parser.addoption(
         "--xla-opt",
-        default="fast-compile",
+        default="full",
         choices=("fast-compile", "full"),
-        help="fast-compile (default): XLA's backend optimisation off (LLVM -O0), as a debug "
-        "build; full: the optimised code that users run",
+        help="full (default): XLA's defaults, the compiler users run; fast-compile: backend "
+        "optimisation off (LLVM -O0) and the legacy emitter, a developer's quicker loop",
     )
 
 
@@ -37,25 +37,19 @@ def pytest_configure(config):
     _share_compilation_cache(config)
 
 
-# The suite is compile-bound: most tests compile a solver for a few small solves. With XLA's
-# backend optimisation off (``jax_disable_most_optimizations``: LLVM at -O0 and no expensive
-# passes; the HLO passes, which decide the arithmetic, still run) a compile takes about 35 %
-# less and the small solves run up to 2.6x slower, which on this suite is about 25 % less
-# wall time (issue 15: tests/test_lbfgs, test_lm_lanes, test_gauss_newton: 367 -> 276 s on
-# 2 cores). Results agree with the optimised build to rounding (no fast-math either way).
-# The optimised build still runs in CI: the bench smoke runs after the suite (``.ci/run``), and
-# so do the bit-for-bit checks between two programs (marker ``exact_arithmetic``) once more
-# under ``--xla-opt full``, which runs the whole suite on it. Subprocesses (CLI commands, the
-# fresh-install venv's, notebook kernels) inherit the choice by environment.
-#
-# Fast-compile also turns XLA's CPU fusion emitters (the MLIR ones, on by default) off for the
-# legacy elemental emitter (``--xla_cpu_use_fusion_emitters=false`` in ``XLA_FLAGS``). Measured
-# on 256 real-log plans (Intel Xeon, 2026-12-15, fast-compile both ways): LM compile 4.3 ->
-# 1.7 s and L-BFGS 6.7 -> 4.4 s, the warm solve no slower (17.8 -> 10.0 ms and 25.3 -> 16.0 ms),
-# plans equal to 1.4e-14. The README's test command: 894-982 s -> 537 s (fresh-install test
-# 213 -> 111 s). Two programs that compute the same thing in different forms can then differ
-# by an ulp (``helpers.assert_same_arithmetic``). XLA aborts the process on a flag it does not
-# know, so it is set only for the jaxlib minor release it was measured on.
+# The suite runs on XLA's defaults, the compiler configuration users get (issue 31: it used to
+# compile with the backend optimisation and the fusion emitters off, and so never ran what a
+# user runs). ``--xla-opt fast-compile`` is a developer's quicker loop: XLA's backend
+# optimisation off (``jax_disable_most_optimizations``: LLVM at -O0, no expensive passes; the
+# HLO passes, which decide the arithmetic, still run) and XLA's CPU fusion emitters (the MLIR
+# ones, on by default) off for the legacy elemental emitter (``--xla_cpu_use_fusion_emitters=
+# false``): about 35 % less compile, small solves up to 2.6x slower, results equal to rounding
+# (Intel Xeon, 2026-12-15; bench/RESULTS.md). Two programs that compute the same thing in
+# different forms can then differ by an ulp (``helpers.assert_same_arithmetic``). XLA aborts
+# the process on a flag it does not know, so the emitter flag is set only for the jaxlib minor
+# release it was measured on. Subprocesses (CLI commands, the fresh-install venv's, notebook
+# kernels) inherit the choice by environment; tests/test_commands.py runs the program with a
+# clean environment, as a user does.
 _EMITTER_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _EMITTER_FLAG_JAXLIB = "0.10."
 
@@ -113,6 +107,7 @@ def pytest_unconfigure(config):
 # for the notebooks down to 22 s for test_stream), so that no long file starts last while the
 # other worker idles; the rest keep their order.
 _LONGEST_FIRST = (
+    "test_commands.py",
     "test_notebooks.py",
     "test_fresh_install.py",
     "test_lbfgs.py",

@@ -237,9 +237,8 @@ def _env(bin_dir: Path) -> dict:
     user: the first command that compiles a program stores it, the later ones load it. The CLI
     bounds that cache, so jax locks it (``filelock`` is a dependency), and the two commands that
     run at once here share it safely. XLA compiles as in the rest of the suite (conftest's
-    ``--xla-opt``, passed on by ``JAX_DISABLE_MOST_OPTIMIZATIONS`` and ``XLA_FLAGS``): what this
-    test checks is what each command prints and returns, and the commands are compile-bound
-    (fast-compile: 213 -> 111 s). The optimised build a user gets runs in CI's bench smoke.
+    ``--xla-opt``, default XLA's own settings, passed on by ``JAX_DISABLE_MOST_OPTIMIZATIONS``
+    and ``XLA_FLAGS``).
     """
     drop = ("PYTHONPATH", "VIRTUAL_ENV", "ECO_JAX_TEST_XLA_CACHE")
     env = {

@@ -147,16 +147,16 @@ def test_no_lapack_kernel_in_the_programs_users_run(x64):
 @pytest.mark.slow
 def test_operator_program_does_not_hang_with_the_users_settings(tmp_path):
     """The regression test of the hang: the operators' program of ``eco-jax study operators``
-    at its defaults, 12 times in a fresh process with the settings the program gives itself
-    (``cli._own_process``: small while-loops as kernels; its persistent cache, here in
-    tmp_path), XLA's pool of the CPU count. Before ``_linalg`` it hung in its first two calls in
+    at its defaults, 12 times in a fresh process with the settings the program gives that
+    command (``cli._own_process``; its persistent cache, here in tmp_path), XLA's pool of the
+    CPU count. Before ``_linalg`` it hung in its first two calls in
     8 of 8 runs; a hang fails with every thread's Python stack (faulthandler)."""
     script = textwrap.dedent(
         """
         import faulthandler, sys
         faulthandler.dump_traceback_later(150, exit=True)
         from eco_jax import cli
-        cli._own_process()
+        cli._own_process("study")
         cli._setup_jax("float64")
         import jax.numpy as jnp
         from eco_jax.studies import paper

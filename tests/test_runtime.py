@@ -166,12 +166,20 @@ def test_small_loop_kernels_take_effect_and_keep_the_results():
     assert kernels["status"] == default["status"]
 
 
-def test_the_program_sets_small_loops_and_keeps_a_users_threshold():
+def test_the_server_sets_small_loops_and_keeps_a_users_threshold():
+    """Only ``eco-jax serve`` (single-plan latency, where the kernels were measured) sets the
+    threshold; every other command runs on XLA's default; a threshold in XLA_FLAGS is kept."""
     probe = (
-        "import json; from eco_jax import cli, runtime; cli._own_process(); "
+        "import json, sys; from eco_jax import cli, runtime; cli._own_process(sys.argv[1]); "
         "print(json.dumps(runtime.small_loop_bytes()))"
     )
-    for flags, want in (("", runtime.SMALL_LOOP_BYTES), (runtime.loop_flags(0, ""), 0)):
+    cases = (
+        ("serve", "", runtime.SMALL_LOOP_BYTES),
+        ("serve", runtime.loop_flags(0, ""), 0),
+        ("study", "", None),
+        ("demo", "", None),
+    )
+    for command, flags, want in cases:
         env = runtime.worker_env(None)
         env[runtime.FLAGS_ENV] = flags
-        assert _probe(probe, env=env) == want
+        assert _probe(probe, command, env=env) == want, command
