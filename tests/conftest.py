@@ -23,10 +23,10 @@ def pytest_addoption(parser):
     parser.addoption("--dtype", default="float64", choices=("float32", "float64"))
     parser.addoption(
         "--xla-opt",
-        default="full",
+        default="fast-compile",
         choices=("fast-compile", "full"),
-        help="full (default): XLA's defaults, the compiler users run; fast-compile: backend "
-        "optimisation off (LLVM -O0) and the legacy emitter, a developer's quicker loop",
+        help="fast-compile (default, the in-process tier): XLA's backend optimisation off "
+        "(LLVM -O0) and the legacy emitter; full: XLA's defaults, the compiler users run",
     )
 
 
@@ -37,19 +37,23 @@ def pytest_configure(config):
     _share_compilation_cache(config)
 
 
-# The suite runs on XLA's defaults, the compiler configuration users get (issue 31: it used to
-# compile with the backend optimisation and the fusion emitters off, and so never ran what a
-# user runs). ``--xla-opt fast-compile`` is a developer's quicker loop: XLA's backend
+# Two tiers in one run (README "Tests"). The users' tier (marker ``users_config``:
+# tests/test_commands.py, every documented command at its defaults, and the hang's regression
+# test in tests/test_linalg.py) runs the installed program in fresh processes with a clean
+# environment: XLA's defaults, the settings the program gives each command, a persistent cache.
+# The in-process tier compiles for speed, ``--xla-opt fast-compile`` (default): XLA's backend
 # optimisation off (``jax_disable_most_optimizations``: LLVM at -O0, no expensive passes; the
 # HLO passes, which decide the arithmetic, still run) and XLA's CPU fusion emitters (the MLIR
 # ones, on by default) off for the legacy elemental emitter (``--xla_cpu_use_fusion_emitters=
 # false``): about 35 % less compile, small solves up to 2.6x slower, results equal to rounding
-# (Intel Xeon, 2026-12-15; bench/RESULTS.md). Two programs that compute the same thing in
-# different forms can then differ by an ulp (``helpers.assert_same_arithmetic``). XLA aborts
-# the process on a flag it does not know, so the emitter flag is set only for the jaxlib minor
-# release it was measured on. Subprocesses (CLI commands, the fresh-install venv's, notebook
-# kernels) inherit the choice by environment; tests/test_commands.py runs the program with a
-# clean environment, as a user does.
+# (Intel Xeon, 2026-12-15; bench/RESULTS.md). The whole suite on XLA's defaults
+# (``--xla-opt full``) took about twice as long on 2 cores (issue 31's note), over CI's budget.
+# Two programs that compute the same thing in different forms can differ by an ulp under the
+# legacy emitter (``helpers.assert_same_arithmetic``), so .ci/run runs the bit-for-bit checks
+# (marker ``exact_arithmetic``) once more under ``--xla-opt full``. XLA aborts the process on a
+# flag it does not know, so the emitter flag is set only for the jaxlib minor release it was
+# measured on. Subprocesses (CLI commands, the fresh-install venv's, notebook kernels) inherit
+# the choice by environment, except the users' tier, which cleans it.
 _EMITTER_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _EMITTER_FLAG_JAXLIB = "0.10."
 

@@ -13,9 +13,9 @@ from eco_jax.data import io
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_LOGS = Path(os.environ.get("ECO_JAX_LOGS", ROOT.parent / "shared" / "data" / "driving_logs"))
 # conftest's fast-compile XLA flags (``--xla_cpu_use_fusion_emitters=false``), "" under
-# ``--xla-opt full`` (the default). Bit-for-bit equalities between two differently built
-# programs hold for XLA's default CPU emitters, which users run; with the legacy emitter they
-# can differ by an ulp. Such tests are marked ``exact_arithmetic``.
+# ``--xla-opt full``. Bit-for-bit equalities between two differently built programs hold for
+# XLA's default CPU emitters, which users run; with the legacy emitter they can differ by an
+# ulp. Such tests are marked ``exact_arithmetic`` and run again under ``--xla-opt full`` (.ci/run).
 SUITE_XLA_FLAGS = os.environ.get("ECO_JAX_TEST_XLA_FLAGS", "")
 DEFAULT_EMITTERS = "--xla_cpu_use_fusion_emitters=false" not in SUITE_XLA_FLAGS
 

@@ -21,7 +21,7 @@ from eco_jax import cli
 
 from .helpers import SHARED_LOGS
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.users_config]
 
 WATCHDOG_S = 420  # s: the slowest command at its defaults took about 100 s on 2 cores
 

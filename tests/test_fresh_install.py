@@ -237,8 +237,8 @@ def _env(bin_dir: Path) -> dict:
     user: the first command that compiles a program stores it, the later ones load it. The CLI
     bounds that cache, so jax locks it (``filelock`` is a dependency), and the two commands that
     run at once here share it safely. XLA compiles as in the rest of the suite (conftest's
-    ``--xla-opt``, default XLA's own settings, passed on by ``JAX_DISABLE_MOST_OPTIMIZATIONS``
-    and ``XLA_FLAGS``).
+    ``--xla-opt``, passed on by ``JAX_DISABLE_MOST_OPTIMIZATIONS`` and ``XLA_FLAGS``); the
+    commands as a user gets them run in tests/test_commands.py.
     """
     drop = ("PYTHONPATH", "VIRTUAL_ENV", "ECO_JAX_TEST_XLA_CACHE")
     env = {

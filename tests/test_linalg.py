@@ -145,6 +145,7 @@ def test_no_lapack_kernel_in_the_programs_users_run(x64):
 
 
 @pytest.mark.slow
+@pytest.mark.users_config
 def test_operator_program_does_not_hang_with_the_users_settings(tmp_path):
     """The regression test of the hang: the operators' program of ``eco-jax study operators``
     at its defaults, 12 times in a fresh process with the settings the program gives that
