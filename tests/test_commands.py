@@ -110,28 +110,31 @@ def test_serve_alpasim_at_its_defaults(workdir):
     tests/test_serve_alpasim.py."""
     pytest.importorskip("grpc")
     argv = ["serve", "alpasim", "--upstream", "127.0.0.1:9", "--port", "0", "--host", "127.0.0.1"]
-    proc = subprocess.Popen(
+    with subprocess.Popen(
         [sys.executable, "-c", PROGRAM, str(WATCHDOG_S), *argv],
         env=_env(workdir),
         cwd=workdir,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-    )
-    try:
-        deadline = time.monotonic() + WATCHDOG_S
-        lines = []
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "listening on" in line:
-                break
-        assert any("listening on" in ln for ln in lines), "".join(lines) + proc.stderr.read()
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=60) == 0, proc.stderr.read()[-4000:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    ) as proc:
+        try:
+            deadline = time.monotonic() + WATCHDOG_S
+            lines = []
+            while time.monotonic() < deadline:
+                line = proc.stdout.readline()
+                if not line:
+                    break
+                lines.append(line)
+                if "listening on" in line:
+                    break
+            listening = any("listening on" in ln for ln in lines)
+            if listening:
+                proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert listening, "".join(lines) + out + err[-4000:]
+    assert proc.returncode == 0, err[-4000:]
