@@ -378,6 +378,12 @@ def _padded(flat: _Flat, start: int, size: int) -> _Flat:
     return _Flat(*(rows(a) for a in flat[:3]), cost.Weights(*(rows(v) for v in flat.weights)))
 
 
+def _sharded(plans) -> bool:
+    """True for a jax array laid out over more than one device (``stream``'s mesh): refine then
+    keeps the caller's shapes and layout instead of padding into a bucket on the host."""
+    return isinstance(plans, jax.Array) and len(plans.sharding.device_set) > 1
+
+
 def solve_bucketed(flat: _Flat, solve) -> RefineResult:
     """Run `flat` (B plans) in bucket-sized chunks: ``solve(chunk, count)`` solves one padded
     chunk (a compiled ``_solve_batch``); returns the B rows of its results, host arrays."""
@@ -396,7 +402,7 @@ def _refine(
 ) -> RefineResult:
     args = _solve_args(plans, history, history_mask, weights, dtype, dt, limits)
     statics = (boundary, config, turn, guard)
-    if _is_traced(*jax.tree.leaves(args)):  # inside the caller's trace: its shapes
+    if _is_traced(*jax.tree.leaves(args)) or _sharded(args[0]):  # the caller's shapes, layout
         return _solve_batch(*args, *statics)
     batch = args[0].shape[:-2]
 
