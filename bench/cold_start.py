@@ -23,6 +23,7 @@ calls with batch sizes drawn from [1, 5000] (seeded): its total time and compila
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -216,22 +217,19 @@ def _commands(tmp: Path) -> None:
     )
     print("| command | cold s (no cache) | warm s (cache filled by the run before) |")
     print("|---|---|---|")
+    out = tmp / "out"
+
+    def run(argv, cache_dir):  # each run writes a fresh OUT (refine resumes an existing one)
+        shutil.rmtree(out, ignore_errors=True)
+        return cli_cell(argv, cache_dir)
+
     for name, argv in (
         ("eco-jax demo", ["demo"]),
-        ("eco-jax refine", ["refine", str(data), str(tmp / "out")]),
+        ("eco-jax refine", ["refine", str(data), str(out)]),
     ):
-        out = tmp / "out"
-        cold = cli_cell(argv, "0")
-        if out.exists():
-            import shutil
-
-            shutil.rmtree(out)
-        cli_cell(argv, cache)
-        if out.exists():
-            shutil.rmtree(out)
-        warm = cli_cell(argv, cache)
-        if out.exists():
-            shutil.rmtree(out)
+        cold = run(argv, "0")
+        run(argv, cache)  # fills the cache
+        warm = run(argv, cache)
         print(f"| `{name}` | {cold:.2f} | {warm:.2f} |", flush=True)
 
 

@@ -20,6 +20,15 @@ SUITE_XLA_FLAGS = os.environ.get("ECO_JAX_TEST_XLA_FLAGS", "")
 DEFAULT_EMITTERS = "--xla_cpu_use_fusion_emitters=false" not in SUITE_XLA_FLAGS
 
 
+def user_env(cache) -> dict:
+    """The environment a user's process gets: this one without the suite's jax / XLA settings
+    (``JAX_*``, ``XLA_*``, ``NPROC``, ``ECO_JAX_TEST*``), the CLI's cache in `cache`."""
+    drop = ("JAX_", "XLA_", "NPROC", "ECO_JAX_TEST")
+    env = {k: v for k, v in os.environ.items() if not k.startswith(drop)}
+    env["ECO_JAX_CACHE"] = str(cache)
+    return env
+
+
 def assert_same_arithmetic(actual, desired):
     """Bit for bit under XLA's default CPU emitters; to a few ulps under the suite's legacy one."""
     if DEFAULT_EMITTERS:

@@ -8,7 +8,6 @@ Each runs under a watchdog: a command still running after ``WATCHDOG_S`` prints 
 Python stack (faulthandler) and fails (``eco-jax study operators`` used to hang; issue 31).
 """
 
-import os
 import signal
 import subprocess
 import sys
@@ -19,7 +18,7 @@ import pytest
 
 from eco_jax import cli
 
-from .helpers import SHARED_LOGS
+from .helpers import SHARED_LOGS, user_env
 
 pytestmark = [pytest.mark.slow, pytest.mark.users_config]
 
@@ -58,10 +57,7 @@ COMMANDS = {
 
 
 def _env(tmp) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "NPROC"))}
-    env = {k: v for k, v in env.items() if not k.startswith("ECO_JAX_TEST")}
-    env["ECO_JAX_CACHE"] = str(tmp / "xla")
-    return env
+    return user_env(tmp / "xla")
 
 
 @pytest.fixture(scope="module")

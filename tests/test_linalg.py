@@ -14,7 +14,6 @@ once on a pool of two, nothing is left to run the pieces. The operators' program
 in 8 of 8 runs before the change (with and without the small-loop kernels, without a cache).
 """
 
-import os
 import subprocess
 import sys
 import textwrap
@@ -26,7 +25,7 @@ import pytest
 
 from eco_jax import _linalg
 
-from .helpers import ROOT
+from .helpers import ROOT, user_env
 
 
 def _spd(rng, n, b=()):
@@ -173,8 +172,7 @@ def test_operator_program_does_not_hang_with_the_users_settings(tmp_path):
         print("ok")
         """
     )
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_", "NPROC"))}
-    env["ECO_JAX_CACHE"] = str(tmp_path / "xla")
+    env = user_env(tmp_path / "xla")
     proc = subprocess.run(
         [sys.executable, "-c", script],
         env=env,
