@@ -81,6 +81,13 @@ class RefineConfig:
 
 DEFAULT = RefineConfig()
 
+# Named ECO configurations that every study shows side by side (``docs/peers.md`` has the
+# measurements behind each). "paper" is the published objective and stays the default.
+PRESETS = {
+    "paper": DEFAULT,
+    "scaled": DEFAULT.replace(turn="scaled"),
+}
+
 UNSET = object()  # a keyword shortcut the caller did not pass
 
 

@@ -18,6 +18,7 @@ Operators (each a pure jnp function of one plan; vmap for batches):
     ``moving_average``     3-point centred moving average
     ``bicycle_fit``        constrained kinematic-bicycle fit (box-limited accel / steering rate)
     ``temporal_ensemble``  exponentially weighted ensemble of overlapping consecutive plans
+    ``autoware_qp``        Autoware's QP trajectory smoother (``qp_smoother``: end free or pinned)
 
 Spline. FITPACK (``scipy.interpolate.UnivariateSpline``, ``make_splrep``) minimises the smoothing
 norm eta = sum_j (jump of g''' at interior knot j)^2 subject to sum_r w_r^2 (y_r - g(t_r))^2 <= s,
@@ -60,6 +61,7 @@ from . import _linalg
 from ._types import Array, Bool, Float
 from .control import bicycle
 from .frames import from_ego, to_ego
+from .qp_smoother import AutowareQPConfig, autoware_qp  # noqa: F401  (the industry peer)
 from .trajectory import wrap
 
 SAVGOL_WINDOW = 5  # samples
