@@ -5,8 +5,8 @@
     r = eco.Refiner(6, 2, batch=(1,), config=config)
 
 The adapters, the proxy, the stream, the studies, the closed loop and tune take the same value.
-Which fields are compiled in and which are data: ``boundary``, ``solver``, ``turn``, ``guard``
-and ``dtype`` are static (a change recompiles); ``weights``, ``dt`` and ``limits`` are arrays.
+Which fields are compiled in and which are data: ``boundary``, ``solver``, ``turn``,
+``deviation``, ``guard`` and ``dtype`` are static (a change recompiles); ``weights``, ``dt`` and ``limits`` are arrays.
 """
 
 import dataclasses
@@ -30,6 +30,8 @@ class RefineConfig:
             their defaults.
         dtype: "float64" (default), "float32", or None for the input's floating dtype.
         turn: the turn-penalty variant, "paper" (default), "scaled" or "none".
+        deviation: how w_d is set, "fixed" (default: as given) or "adaptive" (per plan, from
+            its own roughness; ``cost``'s module docstring).
         guard: None (default) or "deficit" (revert plans whose kinematic deficit rose).
         limits: the guard's motion limits, a ``Limits`` or a preset name ("paper", "hugsim",
             "navsim").
@@ -44,6 +46,7 @@ class RefineConfig:
     solver: SolverConfig = dataclasses.field(default_factory=lambda: solver_config("lm"))
     dtype: str | None = "float64"
     turn: str = "paper"
+    deviation: str = "fixed"
     guard: str | None = None
     limits: Limits = dataclasses.field(default_factory=lambda: limits_preset("paper"))
     dt: float = DEFAULT_DT
@@ -58,6 +61,7 @@ class RefineConfig:
             "solver": solver_config(self.solver),
             "dtype": _checks.check_dtype(self.dtype),
             "turn": cost.check_turn(self.turn),
+            "deviation": cost.check_deviation(self.deviation),
             "guard": _checks.check_guard(self.guard),
             "limits": limits_preset(self.limits),
         }
@@ -75,6 +79,7 @@ class RefineConfig:
             "boundary": self.boundary,
             "config": self.solver,
             "turn": self.turn,
+            "deviation": self.deviation,
             "guard": self.guard,
         }
 

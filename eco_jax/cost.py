@@ -51,6 +51,29 @@ and "none" is an equally documented choice. The numbers, and those behind l1 and
 bench/results/2026-12-22-solver-docstring-history.md; each variant's throughput:
 ``bench/refine_throughput.py --turns``.
 
+Deviation weight (``deviation``, a static option like ``turn``):
+
+    "fixed"     w_d as given, the same for every plan (the paper; the default).
+    "adaptive"  w_d' = clip(w_s kappa / (R - R_0), w_d, 10 w_s) per plan, where
+                R = S(z0) / #triples is the policy plan's own roughness (its smoothness term per
+                counted triple, history anchored), R_0 = 0.05 and kappa = 1/6 (m^2 + rad^2).
+
+Why "adaptive": J is the negative log posterior of a plan whose waypoints are the truth plus
+noise of variance s_n^2 under a prior on the truth's second differences of variance s_a^2, when
+w_d / w_s = s_a^2 / s_n^2 (both per coordinate). One fixed ratio is right for one noise level
+only: the paper's 60:1 smooths a clean plan (a recorded future moved 0.26 m, ADE) as hard as a
+noisy one, and a ratio that keeps clean plans leaves noise in. Each plan carries its own
+estimate: its roughness is R = R_drive + 12 s_n^2 (i.i.d. noise on both coordinates), with
+R_drive the roughness of real driving, so s_a^2 / s_n^2 = 6 R_0 / (R - R_0) taking R_0 = the
+median roughness of the recorded futures of the training logs (0.054, so R_0 = 0.05). That gives
+kappa = 6 R_0 = 0.3; measured on the training logs' noisy and recorded plans, half of it (1/6)
+kept recorded futures within 0.04 m and cut noise best (correlated policy noise is smoother than
+i.i.d. noise, so R under-reads it). The floor w_d keeps the paper's weight as the least
+deviation weight, the cap keeps a plan already smoother than real driving (R <= R_0) nearly
+where it is. Headings count in R as in S (1 rad^2 per m^2), so a plan whose headings swing (a
+near-standing noisy plan) is smoothed even when its positions barely move. The measurements:
+bench/results/2026-12-22-peer-smoother.md; ``docs/peers.md``.
+
 Every term is written once as a residual; the scalar is the sum of squares, and Gauss-Newton
 stacks sqrt(w) * r (``residuals``). Each turn variant also gives its residual's analytic partials
 with respect to the chords (``turn_parts``, ``turn_curvature``), elementwise over any leading
@@ -60,6 +83,7 @@ Jacobian (and the same curvature) by hand.
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from ._types import Array, Bool, Float, Scalar, ScalarLike
@@ -71,6 +95,17 @@ MIN_TURN_SEGMENT = 0.1  # m: l0, both segments must be longer for the turn penal
 MAX_TURN_RATE = 0.95  # rad/s: omega0, the implied yaw rate below which a turn is free ("scaled")
 TURN_FADE = 0.2  # m: l1, the chord length at which the "scaled" penalty is half faded out
 TURNS = ("paper", "scaled", "none")  # the turn-penalty variants (module docstring)
+DEVIATIONS = ("fixed", "adaptive")  # how w_d is set (module docstring, "Deviation weight")
+ROUGHNESS_FLOOR = 0.05  # m^2 + rad^2 per triple: R_0, real driving's roughness (median, logs)
+ADAPTIVE_GAIN = 1.0 / 6.0  # m^2 + rad^2: kappa, w_d = w_s kappa / (R - R_0)
+ADAPTIVE_CAP = 10.0  # w_d <= ADAPTIVE_CAP w_s
+
+
+def check_deviation(deviation: str) -> str:
+    """Validate a deviation-weight mode; raise ValueError naming the choices."""
+    if deviation not in DEVIATIONS:
+        raise ValueError(f"deviation must be one of {DEVIATIONS}, got {deviation!r}")
+    return deviation
 
 
 def check_turn(turn: str) -> str:
@@ -375,6 +410,28 @@ def deviation_residual(x: Float[Array, "N 3"], ref: Float[Array, "N 3"]) -> Floa
 def deviation(x: Float[Array, "N 3"], ref: Float[Array, "N 3"]) -> Scalar:
     """Deviation cost D (m^2 + rad^2)."""
     return jnp.sum(deviation_residual(x, ref) ** 2)
+
+
+def roughness(problem: Problem) -> Scalar:
+    """R: the policy plan's smoothness term per counted triple, S(z0) / #triples (m^2 + rad^2)."""
+    _, z, mask = _z_and_mask(problem.ref, problem)
+    return smoothness(z, mask) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def adaptive_weights(problem: Problem, weights: Weights) -> Weights:
+    """`weights` with w_d set from the plan's own roughness (module docstring, "adaptive"):
+    w_d' = clip(w_s kappa / (R - R_0), w_d, ADAPTIVE_CAP w_s)."""
+    excess = jnp.maximum(roughness(problem) - ROUGHNESS_FLOOR, 1e-12)
+    w_d = jnp.clip(weights.w_s * ADAPTIVE_GAIN / excess, weights.w_d, ADAPTIVE_CAP * weights.w_s)
+    return weights._replace(w_d=w_d)
+
+
+def effective_weights(problems: Problem, weights: Weights, deviation: str) -> Weights:
+    """The weights a batch of problems (leading dim B) is solved with: `weights` ("fixed") or
+    ``adaptive_weights`` per plan ("adaptive")."""
+    if check_deviation(deviation) == "fixed":
+        return weights
+    return jax.vmap(adaptive_weights)(problems, weights)
 
 
 class Terms(NamedTuple):

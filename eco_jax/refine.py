@@ -271,10 +271,11 @@ def _refine(plans, history, history_mask, config: RefineConfig, dtype) -> Refine
     return out if isinstance(plans, np.ndarray) else RefineResult(*map(jnp.asarray, out))
 
 
-@jax.jit(static_argnames=("boundary", "config", "turn", "guard"))
+@jax.jit(static_argnames=("boundary", "config", "turn", "deviation", "guard"))
 def batch_program(
-    plans, history, history_mask, weights, dt, limits, boundary, config, turn, guard, count=None
-) -> RefineResult:
+    plans, history, history_mask, weights, dt, limits, boundary, config, turn, guard,
+    count=None, deviation="fixed",
+) -> RefineResult:  # fmt: skip
     """Flatten the batch, solve every plan (``solvers.solve``), restore the batch shape: one
     compiled call, pre- and post-processing included, so a B = 1 call pays one dispatch.
 
@@ -289,6 +290,7 @@ def batch_program(
     mask = jnp.broadcast_to(history_mask, batch + (k,)).reshape(b, k)
     w = cost.Weights(*(jnp.broadcast_to(v, batch).reshape(b) for v in weights))
     problems = jax.vmap(lambda r, h, m: make_problem(r, h, m, boundary, dt=dt))(ref, hist, mask)
+    w = cost.effective_weights(problems, w, deviation)
     x, j1, j0, steps, conv, status = solvers.solve(ref, problems, w, config, turn=turn, count=count)
     if guard == "deficit":
         x, j1, conv, status = _guard(ref, x, j0, j1, conv, status, hist, mask, dt, limits, d)

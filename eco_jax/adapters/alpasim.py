@@ -204,8 +204,13 @@ class AlpasimAdapter:
         )
 
 
-@functools.partial(jax.jit, static_argnames=("k", "dt", "n", "boundary", "config", "turn", "guard"))
-def _step(times, poses, rel, world, weights, limits, *, k, dt, n, boundary, config, turn, guard):
+@functools.partial(
+    jax.jit, static_argnames=("k", "dt", "n", "boundary", "config", "turn", "deviation", "guard")
+)
+def _step(
+    times, poses, rel, world, weights, limits, *, k, dt, n, boundary, config, turn, deviation,
+    guard,
+):  # fmt: skip
     """One AlpaSim refinement (module Notation), all in one compiled program.
 
     Args:
@@ -221,6 +226,7 @@ def _step(times, poses, rel, world, weights, limits, *, k, dt, n, boundary, conf
         boundary: the boundary conditions (static).
         config: the solver's config (static).
         turn: the turn-penalty variant (static).
+        deviation: how w_d is set, "fixed" or "adaptive" (static).
         guard: the do-no-harm guard, or None (static).
 
     Returns:
@@ -236,8 +242,9 @@ def _step(times, poses, rel, world, weights, limits, *, k, dt, n, boundary, conf
     x0 = x0.at[:, 2].set(wrap(x0[:, 2]))
     dt_ = jnp.asarray(dt, times.dtype)
     res = batch_program(
-        x0[None], hist[None], mask[None], weights, dt_, limits, boundary, config, turn, guard
-    )
+        x0[None], hist[None], mask[None], weights, dt_, limits, boundary, config, turn, guard,
+        deviation=deviation,
+    )  # fmt: skip
     delta = res.poses[0] - x0
     delta = delta.at[:, 2].set(wrap(delta[:, 2]))
     knots = jnp.concatenate([jnp.zeros(1, grid.dtype), grid])
