@@ -91,6 +91,8 @@ DEFAULT = RefineConfig()
 PRESETS = {
     "paper": DEFAULT,
     "scaled": DEFAULT.replace(turn="scaled"),
+    # the configuration that beats Autoware's QP smoother (docs/peers.md)
+    "adaptive": DEFAULT.replace(turn="scaled", deviation="adaptive", guard="deficit"),
 }
 
 UNSET = object()  # a keyword shortcut the caller did not pass

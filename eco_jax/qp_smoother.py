@@ -28,8 +28,10 @@ Output, as Autoware's post-processing: positions are the smoothed points at the 
 p_{r (i + 1)}; headings are the azimuth of the next 0.1 s segment (the last point: of its
 previous segment). Autoware leaves a plan whose path is shorter than 0.5 m untouched, and so
 does this (a standing plan comes back bit for bit). Under ECO's boundary conditions, as the other
-operators (``operators``): h_0 is the first fixed point; with ``fixed_end >= 1`` the endpoint
-comes back bit for bit, heading included; the executed history is not used (Autoware's
+operators (``operators``): h_0 is the first fixed point; with ``fixed_end >= 1`` the endpoint's
+position comes back bit for bit and its heading is recomputed like every other (Autoware's
+post-processing: the fixed points' orientations too come from the tangent); the executed
+history is not used (Autoware's
 ``TrajectoryExtender``, which would add it, is off by default and runs after the smoother).
 Two departures, both where Autoware's output is undefined: a segment shorter than
 ``MIN_TANGENT`` keeps the input heading (Autoware takes atan2(0, 0) = 0), and a plan with a
@@ -194,8 +196,8 @@ def autoware_qp(
     p = smooth_points(p0, config)
     rows = r * jnp.arange(1, plan.shape[0] + 1)
     out = jnp.concatenate([p[rows], wrap(_headings(p, rows, plan[:, 2]))[:, None]], axis=1)
-    if config.pinned:
-        out = out.at[-1].set(plan[-1])
+    if config.pinned:  # the fixed end point's position bit for bit; its heading is Autoware's
+        out = out.at[-1, :2].set(plan[-1, :2])
     length = jnp.sum(jnp.linalg.norm(jnp.diff(p0, axis=0), axis=-1))
     keep = (length < MIN_PATH) | ~jnp.all(jnp.isfinite(out)) | ~jnp.all(jnp.isfinite(plan))
     return jnp.where(keep, plan, out)
