@@ -6,7 +6,8 @@
 
 The adapters, the proxy, the stream, the studies, the closed loop and tune take the same value.
 Which fields are compiled in and which are data: ``boundary``, ``solver``, ``turn``,
-``deviation``, ``guard`` and ``dtype`` are static (a change recompiles); ``weights``, ``dt`` and ``limits`` are arrays.
+``deviation``, ``guard`` and ``dtype`` are static (a change recompiles); ``weights``, ``dt`` and
+``limits`` are arrays.
 """
 
 import dataclasses

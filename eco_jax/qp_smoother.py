@@ -20,9 +20,11 @@ Defaults (Autoware's): w_smooth = 10, v_th = 0.3 m/s, k = 50, w_min = 0.01, w_ma
 
 Autoware solves J with OSQP (eps 1e-4, at most 100 iterations). Its only constraints fix points,
 so J restricted to the free points is an unconstrained strictly convex quadratic (w_j > 0): here
-it is solved exactly, for the correction d = p - p0 (small, so float32 keeps its digits), by a
-Cholesky factorisation of the masked system (``eco_jax._linalg``: plain HLO, no LAPACK call).
-``tests/test_autoware_qp.py`` checks it against OSQP itself and an independent scipy solve.
+it is solved exactly, for the correction d = p - p0, by a banded Cholesky factorisation of the
+masked system (pentadiagonal: one pass over the F points per plan, plain HLO, no LAPACK call);
+the right-hand side c D^T D p0 is formed from differences of p0, which vanish inside each linear
+segment, so float32 loses no digits to the positions' magnitude.
+``tests/test_qp_smoother.py`` checks it against OSQP itself and an independent scipy solve.
 
 Output, as Autoware's post-processing: positions are the smoothed points at the plan's instants
 p_{r (i + 1)}; headings are the azimuth of the next 0.1 s segment (the last point: of its
@@ -40,12 +42,12 @@ non-finite value comes back unchanged (OSQP would fail, and Autoware keeps the i
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import nn
+from jax import lax, nn
 
-from . import _linalg
 from ._types import Array, Float
 from .trajectory import DEFAULT_DT, wrap
 
@@ -134,10 +136,20 @@ def fidelity_weights(p0: Float[Array, "F 2"], config: AutowareQPConfig) -> Float
     return config.min_fidelity + (config.max_fidelity - config.min_fidelity) * sig
 
 
-def second_difference(f: int, dtype) -> Float[Array, "F-2 F"]:
-    """D with (D p)_j = p_{j+2} - 2 p_{j+1} + p_j."""
-    eye = jnp.eye(f, dtype=dtype)
-    return eye[2:] - 2.0 * eye[1:-1] + eye[:-2]
+def _second_difference(p: Float[Array, "F 2"]) -> Float[Array, "F-2 2"]:
+    """(D p)_j = p_{j+2} - 2 p_{j+1} + p_j, from differences (zero inside a linear segment)."""
+    step = jnp.diff(p, axis=0)
+    return step[1:] - step[:-1]
+
+
+def _second_difference_t(r: Float[Array, "F-2 2"]) -> Float[Array, "F 2"]:
+    """D^T r."""
+    pad = jnp.zeros((2,) + r.shape[1:], r.dtype)
+    return (
+        jnp.concatenate([r, pad])
+        - 2.0 * jnp.concatenate([pad[:1], r, pad[:1]])
+        + jnp.concatenate([pad, r])
+    )
 
 
 def free_points(f: int, config: AutowareQPConfig) -> Array:
@@ -146,16 +158,70 @@ def free_points(f: int, config: AutowareQPConfig) -> Array:
     return (j >= config.fixed_start) & (j < f - config.fixed_end)
 
 
+class Bands(NamedTuple):
+    """A symmetric pentadiagonal matrix by its bands: a0[j] = A[j, j], a1[j] = A[j, j+1],
+    a2[j] = A[j, j+2] (a1, a2 zero-padded to length F)."""
+
+    a0: Array
+    a1: Array
+    a2: Array
+
+
+def system(p0: Float[Array, "F 2"], config: AutowareQPConfig) -> Bands:
+    """The masked system of the correction: c D^T D + diag(w) on the free points, identity on
+    the fixed ones (no coupling between the two), c = w_smooth / tau^2."""
+    f = p0.shape[0]
+    c = config.weight_smoothness / config.time_step**2
+    j = jnp.arange(f)
+    last = f - 1
+    lap0 = jnp.where((j == 0) | (j == last), 1.0, jnp.where((j == 1) | (j == last - 1), 5.0, 6.0))
+    lap1 = jnp.where((j == 0) | (j == last - 1), -2.0, -4.0) * (j < last)
+    lap2 = 1.0 * (j < last - 1)
+    free = free_points(f, config).astype(p0.dtype)
+    nxt = lambda k: jnp.concatenate([free[k:], jnp.zeros((k,), free.dtype)])  # noqa: E731
+    a0 = free * (c * lap0 + fidelity_weights(p0, config)) + (1.0 - free)
+    return Bands(a0.astype(p0.dtype), (c * lap1 * free * nxt(1)).astype(p0.dtype),
+                 (c * lap2 * free * nxt(2)).astype(p0.dtype))  # fmt: skip
+
+
+def banded_solve(bands: Bands, b: Float[Array, "F k"]) -> Float[Array, "F k"]:
+    """x with A x = b for a symmetric positive definite pentadiagonal A: banded Cholesky
+    A = L L^T and the two substitutions, each one pass over the F rows (O(F) per plan)."""
+    zero = jnp.zeros((), b.dtype)
+
+    def forward(carry, row):  # L's row j from its two predecessors, then y_j
+        (l0p, l1p, y1), (l0pp, y2) = carry
+        a0, a1m, a2m, bj = row  # A[j, j], A[j-1, j], A[j-2, j], b_j
+        l2 = a2m / l0pp
+        l1 = (a1m - l2 * l1p) / l0p
+        l0 = jnp.sqrt(a0 - l1**2 - l2**2)
+        y = (bj - l1 * y1 - l2 * y2) / l0
+        return ((l0, l1, y), (l0p, y1)), (l0, l1, l2, y)
+
+    a1m = jnp.concatenate([jnp.zeros((1,), b.dtype), bands.a1[:-1]])
+    a2m = jnp.concatenate([jnp.zeros((2,), b.dtype), bands.a2[:-2]])
+    one, yz = jnp.ones((), b.dtype), jnp.zeros(b.shape[1:], b.dtype)
+    init = ((one, zero, yz), (one, yz))
+    _, (l0, l1, l2, y) = lax.scan(forward, init, (bands.a0, a1m, a2m, b))
+
+    def backward(carry, row):  # x_j = (y_j - L[j+1, j] x_{j+1} - L[j+2, j] x_{j+2}) / L[j, j]
+        x1, x2 = carry
+        l0j, l1n, l2n, yj = row
+        x = (yj - l1n * x1 - l2n * x2) / l0j
+        return (x, x1), x
+
+    l1n = jnp.concatenate([l1[1:], jnp.zeros((1,), b.dtype)])
+    l2n = jnp.concatenate([l2[2:], jnp.zeros((2,), b.dtype)])
+    _, x = lax.scan(backward, (yz, yz), (l0, l1n, l2n, y), reverse=True)
+    return x
+
+
 def smooth_points(p0: Float[Array, "F 2"], config: AutowareQPConfig) -> Float[Array, "F 2"]:
     """argmin J with the fixed points held (exact; solved for the correction p - p0)."""
-    f = p0.shape[0]
-    d2 = second_difference(f, p0.dtype)
-    lap = (config.weight_smoothness / config.time_step**2) * (d2.T @ d2)
-    free = free_points(f, config).astype(p0.dtype)
-    hess = lap + jnp.diag(fidelity_weights(p0, config))
-    masked = free[:, None] * hess * free[None, :] + jnp.diag(1.0 - free)
-    rhs = -free[:, None] * (lap @ p0)
-    return p0 + _linalg.cho_solve(_linalg.cholesky(masked), rhs)
+    c = config.weight_smoothness / config.time_step**2
+    free = free_points(p0.shape[0], config).astype(p0.dtype)
+    rhs = -c * free[:, None] * _second_difference_t(_second_difference(p0))
+    return p0 + banded_solve(system(p0, config), rhs)
 
 
 def _headings(p: Float[Array, "F 2"], rows: Array, fallback: Float[Array, "n"]):
