@@ -71,6 +71,7 @@ nav:
   - Getting started: getting-started.md
   - What ECO computes: objective.md
   - Where the published objective distorts plans: envelope.md
+  - Against Autoware's QP smoother: peers.md
   - Command line: commands.md
   - Datasets:
       - Refining a recorded dataset: datasets.md
@@ -106,6 +107,7 @@ nav:
       - eco_jax.metrics: api/metrics.md
       - eco_jax.solvers: api/solvers.md
       - eco_jax.operators: api/operators.md
+      - eco_jax.qp_smoother: api/qp_smoother.md
       - eco_jax.stream: api/stream.md
       - eco_jax.data.io: api/data.io.md
       - eco_jax.adapters: api/adapters.md

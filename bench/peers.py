@@ -27,6 +27,7 @@ import argparse
 import platform
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -47,7 +48,7 @@ DT = 0.5
 N = 6
 SAMPLES = 4
 HIGHWAY = 15.0  # m/s: mean speed of the recorded future from which a window counts as highway
-LOGS = "../shared/data/driving_logs"
+LOGS = Path(__file__).resolve().parents[2] / "shared" / "data" / "driving_logs"
 
 
 def cpu_name() -> str:
@@ -61,8 +62,10 @@ def cpu_name() -> str:
 
 
 def split_inputs(split: str, max_windows: int | None):
-    logs = io.load_logs(LOGS) if __import__("os").path.isdir(LOGS) else io.load_sample()
+    logs = io.load_logs(LOGS) if LOGS.is_dir() else io.load_sample()
     logs = [g for g in logs if is_eval_log(g.name) == (split == "held-out")]
+    if not logs:
+        raise SystemExit(f"no {split} logs: the training logs are in {LOGS}")
     cfg = paper.StudyConfig(n=N, max_windows=max_windows)
     return paper.study_inputs(logs, cfg), [g.name for g in logs]
 

@@ -302,7 +302,8 @@ def cmd_closed_loop(args) -> int:
 
     logs = io.load_logs(args.logs, "nuscenes_*.npz") if args.logs else io.load_sample()
     profiles = _pick(args.profiles, closed_loop.PROFILES, "profile")
-    variants = _pick(args.variants, closed_loop.LOOP_VARIANTS, "variant")
+    names = args.variants or ",".join(closed_loop.DEFAULT_VARIANTS)
+    variants = _pick(names, closed_loop.LOOP_VARIANTS, "variant")
     if profiles is None or variants is None:
         return 2
     policy = None
@@ -332,7 +333,7 @@ def cmd_closed_loop(args) -> int:
     print(f"  wall time            {time.perf_counter() - t0:.1f} s (with compile)")
     if args.burden:
         rep = closed_loop.burden_replay(logs, seed=args.seed, samples=args.samples, eco=eco)
-        _print_burden(rep)
+        print(closed_loop.format_burden(rep))
     return 0
 
 
@@ -348,31 +349,6 @@ def _loop_policy(name: str):
         return None
 
 
-def _print_burden(rep) -> None:
-    from .control import burden
-
-    everything = np.ones(rep.speed.shape, bool)
-    for label, keep in (("all windows", everything), ("moving > 1 m/s", rep.speed > 1.0)):
-        s = burden.summarize(
-            burden.Burden(*(a[keep] for a in rep.base)),
-            burden.Burden(*(a[keep] for a in rep.eco)),
-        )
-        print(f"  controller burden, {label}: {s['pairs']} pairs")
-        print(
-            f"    tracker cost       {s['cost_base']:.2f} -> {s['cost_eco']:.2f} "
-            f"({s['cost_change'] * 100:+.1f}%), lower for {s['cost_lower_fraction'] * 100:.0f}%"
-        )
-        print(
-            f"    steer-rate sat.    {s['saturation_base'] * 100:.1f}% -> "
-            f"{s['saturation_eco'] * 100:.1f}%"
-        )
-        print(
-            f"    first-input error  {s['first_error_base']:.3f} -> "
-            f"{s['first_error_eco']:.3f} m (0.25 s);  {s['waypoint_error_base']:.3f} -> "
-            f"{s['waypoint_error_eco']:.3f} m (held 0.5 s vs waypoint 0)"
-        )
-
-
 def _add_closed_loop(sub) -> None:
     p = sub.add_parser("closed-loop", help="log-replay closed loop, with and without ECO")
     p.add_argument("--logs", default=None, help="nuscenes_*.npz directory (default: sample)")
@@ -383,8 +359,10 @@ def _add_closed_loop(sub) -> None:
     p.add_argument("--weights", type=_parse_weights, default="3,8,0.05", help="w_s,w_c,w_d")
     p.add_argument(
         "--variants",
-        default="raw,paper,scaled,paper+guard",
-        help="table rows: raw, paper, scaled, none, paper+guard, eco (= --turn / --guard)",
+        default=None,
+        help="table rows (default closed_loop.DEFAULT_VARIANTS: raw, eco:<preset> for every "
+        "config.PRESETS entry, paper+guard, autoware_qp, autoware_qp_pinned); also paper, "
+        "scaled, none, eco (= --turn / --guard)",
     )
     p.add_argument("--burden", action="store_true", help="also run the controller-burden replay")
     p.add_argument("--samples", type=int, default=4, help="emulated plans per window (burden)")

@@ -115,21 +115,52 @@ def test_eco_lowers_tracking_cost_on_real_windows(x64):
 
 @pytest.mark.slow
 def test_burden_replay_pairs_on_a_real_log(x64):
-    """The replay pairs every window x sample; ECO plans are easier to track on moving windows."""
+    """The replay pairs every window x sample for every method ("eco", the presets, the QP
+    forms); ECO plans are easier to track on moving windows; the QP rows are Autoware's
+    smoother on the same plans; ADE is recomputed from the plans and the recorded futures."""
     import eco_jax as eco
-    from eco_jax import closed_loop
+    from eco_jax import closed_loop, qp_smoother
+    from eco_jax.config import PRESETS
 
     log = helpers.real_logs()[0]
     rep = closed_loop.burden_replay([log], seed=0, samples=2, stride=2.0)
     windows = eco.windows_from_log(log.times, log.ego_pose, K=2, N=6, dt=0.5, stride=2.0)
     pairs = 2 * len(windows.t_now)
-    assert rep.speed.shape == (pairs,)
-    for b in (rep.base, rep.eco):
+    assert list(rep.methods) == ["eco", *(f"eco:{p}" for p in PRESETS), *qp_smoother.PEERS]
+    assert rep.eco is rep.methods["eco"]
+    assert rep.speed.shape == (pairs,) and rep.future.shape == (pairs, N, 3)
+    np.testing.assert_array_equal(rep.future[::2], np.asarray(windows.future))
+    for b in (rep.base, *rep.methods.values()):
         for field in b:
             assert field.shape == (pairs,) and np.all(np.isfinite(field))
         assert np.all((b.saturation >= 0) & (b.saturation <= 1))
+    for name in rep.methods:
+        assert np.isfinite(rep.ms_per_plan[name]) and rep.ms_per_plan[name] > 0, name
+    for name, p in rep.plans.items():  # ADE to the recorded future, in numpy
+        err = np.linalg.norm(p[..., :2] - rep.future[..., :2], axis=-1).mean(-1)
+        np.testing.assert_allclose(rep.ade[name], err, rtol=1e-12, atol=1e-12)
+    base = rep.plans["base"]
+    for name, qp in qp_smoother.PEERS.items():
+        want = np.asarray(qp_smoother.smooth(base, config=qp, dt=DT))
+        np.testing.assert_array_equal(rep.plans[name], want)
+        assert np.abs(want - base).max() > 1e-3, name
+    # the QP rows' burdens are those of its plans, tracked here from the same logged states
+    times, poses = jnp.asarray(log.times), jnp.asarray(log.ego_pose)
+    state = np.asarray(jax.vmap(lambda t: closed_loop.logged_state(times, poses, t))(windows.t_now))
+    state = np.repeat(state, 2, axis=0)
+    track = jax.jit(jax.vmap(lambda p, v, d: burden.controller_burden(p, v, d, dt=DT)))
+    for name in ("autoware_qp_pinned", "eco"):
+        got = track(
+            jnp.asarray(rep.plans[name]), jnp.asarray(state[:, 3]), jnp.asarray(state[:, 4])
+        )
+        for a, b in zip(got, rep.methods[name], strict=True):
+            np.testing.assert_allclose(np.asarray(a), b, rtol=1e-9, atol=1e-12)
     moving = rep.speed > 1.0
     assert moving.sum() >= 4
     # the paper's claim, on real windows: ECO lowers the tracker's objective for most pairs
     assert np.mean(rep.eco.cost[moving] < rep.base.cost[moving]) > 0.6
     assert np.mean(rep.eco.cost[moving]) < np.mean(rep.base.cost[moving])
+    text = closed_loop.format_burden(rep)
+    for name in ("base", *rep.methods):
+        assert sum(ln.split()[:1] == [name] for ln in text.splitlines()) == 2, name
+    assert "ADE m" in text and "ms/plan" in text

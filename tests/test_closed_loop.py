@@ -1,5 +1,6 @@
 """closed_loop: route projection, plan scores on hand-built scenes, history buffer, real runs."""
 
+import dataclasses
 import functools
 
 import jax
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 
 from eco_jax import closed_loop as cl
-from eco_jax import emulate, history_from_log
+from eco_jax import emulate, history_from_log, qp_smoother, refine
+from eco_jax.config import PRESETS
 from eco_jax.cost import Weights
 from eco_jax.data.io import Log
 
@@ -102,13 +104,120 @@ def test_format_table():
     row = {f: 0.5 for f in ("score", "rc", "nc", "ttc", "com")}
     row.update({f + "_std": 0.1 for f in ("score", "rc", "nc", "ttc", "com")})
     row.update(profile="default", variant="paper+guard", eco=True, collisions=0, off_route=1)
-    row.update(wall_s=2.0)
+    row.update(wall_s=2.0, ade=1.25, ade_std=0.125)
     for seg in cl.SEGMENTS:
         row.update({f"{seg}_{f}": 0.25 for f in ("score", "nc", "ttc", "com")})
         row[f"{seg}_steps"] = 7
-    text = cl.format_table([row])
+    qp = dict(row, variant="autoware_qp_pinned", ade=0.75)
+    text = cl.format_table([row, qp])
     assert "HD-score" in text and "default" in text and "drivable" in text
     assert "paper+guard" in text and "turn step" in text and "str. COM" in text
+    lines = text.splitlines()
+    assert "ADE m" in lines[0] and "1.250 +/-0.125" in lines[2] and "0.750 +/-0.125" in lines[3]
+    assert lines[3].split()[:2] == ["default", "autoware_qp_pinned"]  # the long name fits
+
+
+def test_loop_variants_have_every_preset_and_both_qp_forms():
+    base = cl.LoopConfig()
+    for name, preset in PRESETS.items():
+        assert f"eco:{name}" in cl.DEFAULT_VARIANTS
+        cfg = cl.with_changes(base, cl.LOOP_VARIANTS[f"eco:{name}"])
+        assert cfg.use_eco and cfg.smoother == "eco"
+        assert cfg.eco == preset.replace(dt=cl.PLAN_DT, dtype=base.eco.dtype)
+    for name in qp_smoother.PEERS:
+        assert name in cl.DEFAULT_VARIANTS
+        cfg = cl.with_changes(base, cl.LOOP_VARIANTS[name])
+        assert cfg.use_eco and cfg.smoother == name
+    # an ECO row after a QP one: the smoother is reset, the loop's own ECO options kept
+    qp = dataclasses.replace(
+        base, use_eco=True, smoother="autoware_qp", eco=base.eco.replace(turn="none")
+    )
+    cfg = cl.with_changes(qp, cl.LOOP_VARIANTS["paper+guard"])
+    assert cfg.smoother == "eco" and (cfg.eco.turn, cfg.eco.guard) == ("paper", "deficit")
+    assert cl.with_changes(qp, cl.LOOP_VARIANTS["eco"]).eco.turn == "none"
+    with pytest.raises(ValueError, match="smoother"):
+        cl.LoopConfig(smoother="osqp")
+
+
+@pytest.mark.slow
+def test_smoothers_are_the_plan_eco_and_autoware_qp(x64):
+    plan = jnp.asarray(helpers.random_walk(6, seed=1, step=4.0, jitter=1.0))
+    hist = jnp.asarray([[-8.0, 0.3, 0.0], [-4.0, 0.1, 0.0]])
+    mask = jnp.asarray([True, True])
+    w = Weights(w_s=2.0)
+    raw = cl._smoother(cl.LoopConfig(), w)(plan, hist, mask)
+    np.testing.assert_array_equal(raw, plan)
+    for name, qp in qp_smoother.PEERS.items():
+        got = cl._smoother(cl.LoopConfig(use_eco=True, smoother=name), w)(plan, hist, mask)
+        np.testing.assert_array_equal(got, qp_smoother.autoware_qp(plan, config=qp, dt=0.5))
+        assert not np.allclose(got, plan)
+    got = cl._smoother(cl.LoopConfig(use_eco=True), w)(plan, hist, mask)
+    want = refine(plan[None], hist[None], mask[None], weights=w).poses[0]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def _noisy_policy(key, pose, t_now, buf_t, poses, scene):
+    """A policy hook whose plan depends only on its key: SPEED along the ego's x axis, seeded
+    noise on every coordinate."""
+    del pose, t_now, buf_t, poses, scene
+    i = jnp.arange(1, 7, dtype=jnp.float64)
+    straight = jnp.stack([SPEED * 0.5 * i, 0.0 * i, 0.0 * i], -1)
+    return straight + jax.random.normal(key, (6, 3)) * jnp.asarray([[0.6, 0.5, 0.1]])
+
+
+def _route_future_ade(plans, poses):
+    """numpy: mean over steps of the plans' ADE to the straight log's route future, seen from
+    each executed pose (route time = x / SPEED on this route)."""
+    out = []
+    for plan, (x, y, th) in zip(plans, poses, strict=True):
+        ahead = SPEED * (x / SPEED + 0.5 * np.arange(1, 7))  # route points (ahead, 0)
+        dx, dy = ahead - x, -y
+        ego = np.stack([np.cos(th) * dx + np.sin(th) * dy, -np.sin(th) * dx + np.cos(th) * dy], -1)
+        out.append(np.linalg.norm(np.asarray(plan)[:, :2] - ego, axis=-1).mean())
+    return float(np.mean(out))
+
+
+@pytest.mark.slow
+def test_autoware_qp_in_the_loop(x64):
+    """The QP rows share one compiled program with raw and ECO; a QP episode is deterministic,
+    differs from raw, ECO and the pinned form, and is the loop of a policy that smooths its own
+    plans with ``qp_smoother.autoware_qp``; its ADE is recomputed from the executed poses."""
+    steps = 6
+    cfg = cl.LoopConfig(max_steps=steps, policy=_noisy_policy)
+    names = ("raw", "paper", "autoware_qp", "autoware_qp_pinned")
+    ((fn, members),) = cl._programs(cfg, {v: cl.LOOP_VARIANTS[v] for v in names}, None)
+    assert [v for v, _ in members] == list(names)
+    sc = _scene()
+    scenes = cl.Scene(*(a[None] for a in sc))
+    keys = jax.vmap(jax.random.key)(jnp.arange(2))
+    profile = emulate.EmulatorProfile()
+
+    def run(i):
+        return cl.Episode(*(np.asarray(a)[0] for a in fn(scenes, keys, profile, jnp.asarray(i))))
+
+    eps = {v: run(i) for i, v in enumerate(names)}
+    qp = eps["autoware_qp"]
+    for f, a in zip(cl.Episode._fields, run(2), strict=True):
+        np.testing.assert_array_equal(a, getattr(qp, f), err_msg=f)
+    for other in ("raw", "paper", "autoware_qp_pinned"):
+        assert np.abs(qp.poses - eps[other].poses).max() > 1e-3, other
+        assert np.all(qp.ade != eps[other].ade), other
+    assert np.all(qp.steps == steps)
+
+    def smoothing_policy(*args):
+        return qp_smoother.autoware_qp(_noisy_policy(*args), config=qp_smoother.END_FREE, dt=0.5)
+
+    own = dataclasses.replace(cfg, policy=smoothing_policy)
+    ref = jax.jit(jax.vmap(lambda k: cl.run_episode(sc, k, profile, Weights(), own)))(keys)
+    for f in ("poses", "score", "com", "ade"):
+        np.testing.assert_allclose(np.asarray(getattr(ref, f)), getattr(qp, f), rtol=0, atol=1e-9)
+    for s, key in enumerate(keys):
+        plans = [smoothing_policy(jax.random.fold_in(key, j), *[None] * 5) for j in range(steps)]
+        want = _route_future_ade(plans, qp.poses[s, :steps])
+        np.testing.assert_allclose(qp.ade[s], want, rtol=1e-9)
+        raw = [_noisy_policy(jax.random.fold_in(key, j), *[None] * 5) for j in range(steps)]
+        want = _route_future_ade(raw, eps["raw"].poses[s, :steps])
+        np.testing.assert_allclose(eps["raw"].ade[s], want, rtol=1e-9)
 
 
 def test_is_turning_is_a_heading_threshold():
@@ -145,6 +254,7 @@ def test_perfect_policy_completes_real_scene(x64):
     ep = _perfect_fn()(sc)
     assert bool(ep.completed) and not bool(ep.collided) and not bool(ep.off_route)
     np.testing.assert_allclose([ep.rc, ep.com, ep.nc, ep.ttc, ep.score], 1.0)
+    assert float(ep.ade) == 0.0  # the plan is the route future itself
     # the executed path stays on the logged route
     played = np.asarray(ep.poses)[: int(ep.steps) + 1, :2]
     route = np.asarray(log.ego_pose)[:, :2]

@@ -42,6 +42,52 @@ def _straight_log(name="nuscenes_scene-9999", agents=((5.0, 0.5), (12.0, -3.0)))
     return io.Log(name, t, ego, np.ones(len(t), bool), ap, av, size, {})
 
 
+@pytest.mark.slow
+def test_score_has_a_row_per_method_equal_to_its_plans(sample):
+    """score(): the QP rows are ``qp_smoother.smooth`` of the same plans, the ECO rows refine's,
+    one row per preset; ADE / FDE / minADE recomputed in numpy; rows in COLUMNS order."""
+    from eco_jax import qp_smoother, refine
+    from eco_jax.config import DEFAULT, PRESETS
+
+    inputs = report.eval_inputs(sample[:1], k=2, n=6, dt=0.5, max_windows=4)
+    rng = np.random.default_rng(0)
+    fut = inputs.future[:, None]
+    p = fut + rng.normal(0.0, [0.5, 0.4, 0.05], (4, 2, 6, 3))  # (W, S, N, 3) noisy futures
+    got = report.score(p, inputs)
+    methods = ["eco", *(f"eco:{name}" for name in PRESETS), *qp_smoother.PEERS]
+    assert list(got["smoothed"]) == methods
+    with jax.enable_x64(True):
+        for name, qp in qp_smoother.PEERS.items():
+            want = np.asarray(qp_smoother.smooth(jnp.asarray(p), config=qp, dt=0.5))
+            np.testing.assert_array_equal(got["smoothed"][name], want)
+            assert np.abs(want - p).max() > 1e-2
+        h = np.broadcast_to(inputs.history[:, None], (4, 2, 2, 3))
+        m = np.broadcast_to(inputs.history_mask[:, None], (4, 2, 2))
+        configs = {"eco": DEFAULT} | {f"eco:{n}": preset for n, preset in PRESETS.items()}
+        for name, cfg in configs.items():
+            want = np.asarray(refine(jnp.asarray(p), h, m, config=cfg).poses)
+            np.testing.assert_allclose(got["smoothed"][name], want, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(got["refined"], got["smoothed"]["eco"])
+    for name in ("raw", *methods):
+        q = p if name == "raw" else got["smoothed"][name]
+        tag = "" if name == "raw" else "_" + name
+        err = np.linalg.norm(q[..., :2] - fut[..., :2], axis=-1)  # (W, S, N)
+        assert got["ade" + tag] == pytest.approx(err.mean(), rel=1e-12)
+        assert got["fde" + tag] == pytest.approx(err[..., -1].mean(), rel=1e-12)
+        assert got["min_ade" + tag] == pytest.approx(err.mean(-1).min(1).mean(), rel=1e-12)
+        ms = got["ms_per_plan" + tag]
+        assert np.isnan(ms) if name == "raw" else (np.isfinite(ms) and ms > 0)
+    assert got["ade_autoware_qp"] != got["ade_eco"] != got["ade"]
+    rows = report.report_rows("noisy", got, methods)
+    assert [r[:2] for r in rows] == [("noisy", m) for m in ("raw", *methods)]
+    assert all(len(r) == len(report.COLUMNS) for r in rows)
+    assert rows[-1][report.COLUMNS.index("ade_m")] == got["ade_autoware_qp_pinned"]
+    text = report.format_report(rows).splitlines()
+    assert text[0].split() == ["policy", *report.COLUMNS[1:]]
+    assert [ln.split()[1] for ln in text[2:-1]] == ["raw", *methods]
+    assert text[2].split()[-1] == "-"  # raw plans: no method time
+
+
 def test_history_features_match_data_logs(sample):
     """The policies' numpy history equals data.logs.history_from_log (the studies' one)."""
     log = sample[0]

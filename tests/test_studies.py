@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from eco_jax import Weights, emulate, metrics, refine, studies
+from eco_jax import Weights, config, emulate, metrics, qp_smoother, refine, studies
 from eco_jax.data import io
 
 CFG = studies.StudyConfig(samples=2, max_windows=10)
@@ -93,19 +93,115 @@ def test_boundary_ablation_one_call_four_variants(inputs):
     assert res.notes and "paper's closed-loop ordering" in res.notes[0]
 
 
-def test_operator_ladder(inputs):
-    res = studies.operator_ladder(inputs, CFG)
-    assert [r[0] for r in res.rows] == list(studies.OPERATOR_NAMES)
-    assert res.arrays["deficit_after"].shape == (len(studies.OPERATOR_NAMES), W, S)
-    # every operator keeps ECO's pinned endpoint
-    np.testing.assert_array_equal(res.arrays["dfde"], 0.0)
+@pytest.fixture(scope="module")
+def ladder(inputs):
+    return studies.operator_ladder(inputs, CFG)
+
+
+def _pinned_end(name: str) -> bool:
+    """Whether a ladder row keeps the plan's endpoint (ECO's default boundary pins it)."""
+    if name == "autoware_qp":
+        return False
+    if name.startswith("eco:"):
+        return config.PRESETS[name.removeprefix("eco:")].boundary.end == "pinned"
+    return True
+
+
+def test_operator_ladder(ladder):
+    res = ladder
+    names = [r[0] for r in res.rows]
+    assert names == list(studies.OPERATOR_NAMES) == list(res.arrays["operators"])
+    assert names[:9] == ["raw", "spline", "savgol", "moving_average", "bicycle", "ensemble",
+                         "autoware_qp", "autoware_qp_pinned", "eco"]  # fmt: skip
+    assert names[9:] == [f"eco:{p}" for p in config.PRESETS] and "eco:paper" in names
+    row = {n: i for i, n in enumerate(names)}
+    assert res.arrays["deficit_after"].shape == (len(names), W, S)
+    # every operator keeps ECO's pinned endpoint, but Autoware's end-free QP (its default)
+    pinned = [row[n] for n in names if _pinned_end(n)]
+    np.testing.assert_array_equal(res.arrays["dfde"][pinned], 0.0)
+    assert np.abs(res.arrays["dfde"][row["autoware_qp"]]).max() > 0
     deficit = res.arrays["deficit_after"].mean(axis=(1, 2))
-    assert deficit[-1] < deficit[0]  # ECO below the raw plans
+    assert deficit[row["eco"]] < deficit[0]  # ECO below the raw plans
     np.testing.assert_allclose(deficit[0], res.arrays["deficit_before"].mean())
     cost = res.arrays["tracker_cost"]
     assert cost.shape == deficit.shape + (W, S) and np.all(np.isfinite(cost)) and np.all(cost >= 0)
     # ECO's plans are cheaper for the tracker to follow than the raw plans (the paper's claim)
-    assert cost[-1].mean() < cost[0].mean()
+    assert cost[row["eco"]].mean() < cost[0].mean()
+    # at the default options the configured "eco" row is the preset "paper"
+    col = {c: i for i, c in enumerate(res.columns)}
+    assert (
+        res.rows[row["eco"]][1 : col["ms_per_plan"]]
+        == res.rows[row["eco:paper"]][1 : col["ms_per_plan"]]
+    )
+    assert any("eco:paper" in note for note in res.notes)
+
+
+def test_operator_ladder_qp_rows_are_qp_smoother_smooth(ladder, inputs):
+    res = ladder
+    names = list(res.arrays["operators"])
+    plans = _plans(inputs)
+    g = np.broadcast_to(inputs.future[:, None], plans.shape)
+    h = np.broadcast_to(inputs.history[:, None], (W, S, 2, 3))
+    m = np.broadcast_to(inputs.history_mask[:, None], (W, S, 2))
+    for name, qp in qp_smoother.PEERS.items():
+        i = names.index(name)
+        with jax.enable_x64(True):
+            x = np.asarray(qp_smoother.smooth(plans, config=qp, dt=CFG.eco.dt))
+            d = metrics.deficit(x, h, m, CFG.eco.dt, CFG.eco.limits)
+        np.testing.assert_allclose(res.arrays["deficit_after"][i], d, atol=1e-12)
+        np.testing.assert_allclose(res.arrays["ade"][i], _ade(x, g), atol=1e-12)
+        np.testing.assert_allclose(res.arrays["dfde"][i], _fde(x, g) - _fde(plans, g), atol=1e-12)
+        if qp.pinned:  # the endpoint's position comes back bit for bit
+            np.testing.assert_array_equal(x[..., -1, :2], plans[..., -1, :2])
+            np.testing.assert_array_equal(res.arrays["dfde"][i], 0.0)
+
+
+def _ade(x, g):
+    """Independent ADE (numpy): mean waypoint distance, positions only."""
+    return np.linalg.norm(x[..., :2] - g[..., :2], axis=-1).mean(-1)
+
+
+def _fde(x, g):
+    return np.linalg.norm(x[..., -1, :2] - g[..., -1, :2], axis=-1)
+
+
+def test_operator_ladder_ade_and_time_per_plan(ladder, inputs):
+    res = ladder
+    names = list(res.arrays["operators"])
+    col = {c: i for i, c in enumerate(res.columns)}
+    plans = _plans(inputs)
+    g = np.broadcast_to(inputs.future[:, None], plans.shape)
+    with jax.enable_x64(True):
+        raw = np.asarray(metrics.ade(plans, g))
+    np.testing.assert_allclose(res.arrays["ade"][0], raw, atol=1e-12)
+    np.testing.assert_allclose(raw, _ade(plans, g), atol=1e-12)
+    # ade is absolute, dade its change from the raw plan's
+    np.testing.assert_allclose(res.arrays["ade"] - res.arrays["ade"][0], res.arrays["dade"],
+                               atol=1e-12)  # fmt: skip
+    for i, r in enumerate(res.rows):
+        assert r[col["ade_m"]] == pytest.approx(res.arrays["ade"][i].mean(), abs=1e-12)
+        assert r[col["ms_per_plan"]] == res.arrays["ms_per_plan"][i] or i == 0
+    ms = res.arrays["ms_per_plan"]
+    assert np.isnan(ms[0])  # raw: nothing runs
+    timed = [names.index(n) for n in names if n.startswith("eco") or n in qp_smoother.PEERS]
+    assert np.all(np.isfinite(ms[timed])) and np.all(ms[timed] > 0)
+    shared = ms[1 : 1 + len(studies.paper.BASELINES)]  # the baselines' one compiled call
+    assert np.all(shared == shared[0]) and shared[0] > 0
+
+
+def test_operator_ladder_figure_draws_every_row_but_raw(ladder):
+    pytest.importorskip("matplotlib")
+    from matplotlib.colors import to_hex
+
+    from eco_jax import plotting
+    from eco_jax.plotting import panels
+
+    fig = plotting.study_figure(ladder, "Operator ladder", W, S)
+    bars = fig.axes[0].patches
+    names = [r[0] for r in ladder.rows[1:]]
+    assert len(bars) == len(names)
+    eco = [n == "eco" or n.startswith("eco:") for n in names]
+    assert [to_hex(b.get_facecolor()) == panels.ECO for b in bars] == eco
 
 
 def test_deficit_law_eco_below_every_base_deficit(inputs):

@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from eco_jax import cli, closed_loop, studies
+from eco_jax import cli, closed_loop, config, metrics, qp_smoother, studies
 from eco_jax.data import io
+from eco_jax.status import Status
 
 from . import helpers
 
@@ -208,6 +209,9 @@ def test_table_rows_equal_a_recount_from_the_per_plan_arrays(quick, x64):
     a = res.arrays
     names = list(a["variants"])
     assert names == list(studies.ENVELOPE_VARIANTS)
+    assert names[:4] == list(env.ECO_VARIANTS) and names[-2:] == list(qp_smoother.PEERS)
+    presets = [f"eco:{p}" for p in config.PRESETS if p not in env.ECO_VARIANTS]
+    assert names[4:-2] == presets and "paper" in names  # the preset "paper" is that variant
     col = {c: i for i, c in enumerate(res.columns)}
     for row in res.rows:
         i = names.index(row[col["variant"]])
@@ -220,11 +224,45 @@ def test_table_rows_equal_a_recount_from_the_per_plan_arrays(quick, x64):
         assert row[col["max_move_m"]] == pytest.approx(a["moved"][i, sel].max(), abs=1e-12)
         assert row[col["reverted"]] == np.count_nonzero(a["status"][i, sel] == env.HARMFUL)
         assert row[col["dade_m"]] == pytest.approx(a["dade"][i, sel].mean(), abs=1e-12)
+        assert row[col["ade_m"]] == pytest.approx(a["ade"][i, sel].mean(), abs=1e-12)
+        assert row[col["ms_per_plan"]] == a["ms_per_plan"][i]
     assert {r[0] for r in res.rows} == {"arc", "noisy", "recorded"}
     # a good plan is its own reference: dADE is the refined plan's ADE, between 0 and the max move
     good = a["set"] != "noisy"
     assert np.all(a["dade"][:, good] >= -1e-12)
     assert np.all(a["dade"][:, good] <= a["moved"][:, good] + 1e-12)
+    # and so its ADE is its dADE; a noisy arc's truth is the perfect arc
+    np.testing.assert_array_equal(a["ade"][:, good], a["dade"][:, good])
+    assert np.all(a["ade"] >= 0) and np.all(np.isfinite(a["ms_per_plan"]))
+    assert np.all(a["ms_per_plan"] > 0)
+
+
+@pytest.mark.slow
+def test_qp_variants_are_qp_smoother_smooth_on_the_same_plans(quick, x64):
+    logs, res = quick
+    a = res.arrays
+    names = list(a["variants"])
+    cfg = studies.EnvelopeConfig.quick()
+    batches, _ = env._inputs(logs, cfg)
+    ((plans, hist, mask, truth),) = batches.values()  # quick: one N
+    plans, truth = np.asarray(plans), np.asarray(truth)
+    for name, qp in qp_smoother.PEERS.items():
+        i = names.index(name)
+        x = np.asarray(qp_smoother.smooth(plans, config=qp, dt=cfg.eco.dt))
+        ade = np.linalg.norm(x[..., :2] - truth[..., :2], axis=-1).mean(-1)
+        ade0 = np.linalg.norm(plans[..., :2] - truth[..., :2], axis=-1).mean(-1)
+        moved = np.linalg.norm(x[..., :2] - plans[..., :2], axis=-1).max(-1)
+        np.testing.assert_allclose(a["ade"][i], ade, atol=1e-12)
+        np.testing.assert_allclose(a["dade"][i], ade - ade0, atol=1e-12)
+        np.testing.assert_allclose(a["moved"][i], moved, atol=1e-12)
+        d = metrics.deficit(x, hist, mask, cfg.eco.dt, cfg.eco.limits)
+        np.testing.assert_allclose(a["deficit_after"][i], d, atol=1e-12)
+        np.testing.assert_array_equal(a["status"][i], Status.CONVERGED)  # nothing reverted
+        if qp.pinned:
+            np.testing.assert_array_equal(x[..., -1, :2], plans[..., -1, :2])
+    col = {c: j for j, c in enumerate(res.columns)}
+    qp_rows = [r for r in res.rows if r[col["variant"]] in qp_smoother.PEERS]
+    assert qp_rows and all(r[col["reverted"]] == 0 for r in qp_rows)
 
 
 @pytest.mark.slow

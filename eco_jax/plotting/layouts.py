@@ -52,7 +52,7 @@ STUDY_PANELS = (  # table column, arrays key of the raw plans' value, y label, t
      "{:.0f}"),
     ("dade_m", None, "dADE (cm)", "dADE vs the recorded future (negative = closer)", "{:+.1f}"),
 )  # fmt: skip
-STUDY_ECO = ("eco", "history+pinned")  # the rows that are ECO as defined (drawn in ECO's colour)
+STUDY_ECO = ("eco", "history+pinned")  # ECO's rows, with "eco:<preset>" (drawn in ECO's colour)
 SCORES_PANELS = (  # Episode field, y label, title
     ("score", "HD-style score (RC x mean step score)", "closed-loop score per noise scale"),
     ("com", "COM (fraction of steps)", "per-step HUGSIM comfort"),
@@ -154,7 +154,7 @@ def study_figure(result: StudyResult, title: str, windows: int, samples: int) ->
     col = {c: i for i, c in enumerate(result.columns)}
     rows = [r for r in result.rows if r[0] not in ("base", "raw")]
     labels = [_bar_label(str(r[0])) for r in rows]
-    colors = [ECO if r[0] in STUDY_ECO else OTHER for r in rows]
+    colors = [ECO if r[0] in STUDY_ECO or str(r[0]).startswith("eco:") else OTHER for r in rows]
     fig, axes = _subplots(1, 3, figsize=(14, 4.2))
     for ax, (column, raw_key, ylabel, panel, fmt) in zip(axes, STUDY_PANELS, strict=True):
         baseline = None if raw_key is None else 100 * float(np.mean(result.arrays[raw_key]))

@@ -17,15 +17,21 @@ Notation (K history poses, N plan waypoints, period dt; poses at t_i = i dt, i =
     per plan    deficit before / after (``metrics.deficit``, limits "paper"), worse: after > before,
                 move = max_j |x*_j - x0_j| (m), dv = max_j |v*_j - v0_j| (m/s) with v_j the speed of
                 the chord into x_j from (h_0, x_0 .. x_{N-1}), COM before / after
-                (``metrics.hugsim_comfort``, limits "hugsim"), dADE = ADE(x*, g) - ADE(x0, g) (m)
-                against g = the perfect arc (noisy arcs) or the plan itself (perfect arcs,
-                recorded futures)
-    per group   mean deficits, fraction worse, max and p95 move, max dv, mean dADE, mean COM, rows
-                reverted by the guard (``refine`` status ``HARMFUL``)
+                (``metrics.hugsim_comfort``, limits "hugsim"), ADE(x*, g) and dADE = ADE(x*, g) -
+                ADE(x0, g) (m) against the truth g = the perfect arc (perfect and noisy arcs) or
+                the recorded future itself (recorded futures)
+    per group   mean deficits, fraction worse, max and p95 move, max dv, mean dADE and ADE, mean
+                COM, rows reverted by the guard (``refine`` status ``HARMFUL``), and the variant's
+                warm time per plan over every plan of the study (``peers``; the same in each of
+                its rows)
 
-Variants (``ENVELOPE_VARIANTS``): sets of ``refine`` keywords; each variant is one compiled call
-over every plan of every set (arcs, noisy arcs, recorded futures) and every N. The question, the
-grid and the results are on the docs page "Where the published objective distorts plans"
+Variants (``ENVELOPE_VARIANTS``), name -> one of: ``refine`` keywords applied to the study's ECO
+options (``ECO_VARIANTS``: the turn penalties and the guard), a ``RefineConfig`` preset
+("eco:<name>", ``peers.at_study``), or an ``AutowareQPConfig`` (Autoware's QP smoother, which
+ignores the history and the guard: its status is ``CONVERGED``, nothing is reverted). Each runs
+as its own compiled call on every plan of every set (arcs, noisy arcs, recorded futures) per N;
+the scores are one more compiled call per N, shared by the variants. The question, the grid and
+the results are on the docs page "Where the published objective distorts plans"
 (``docs/envelope.md``). The noisy plans are an emulation of policies' sampling noise
 (``emulate``), not policy outputs.
 """
@@ -39,12 +45,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import emulate, metrics
+from .. import emulate, metrics, qp_smoother
 from .._types import ArrayLike
 from ..closed_loop import is_turning
 from ..config import RefineConfig
 from ..data.logs import windows_from_log
-from ..refine import HARMFUL, precision, refine
+from ..qp_smoother import AutowareQPConfig
+from ..refine import HARMFUL, precision
+from . import peers
 from .paper import PAPER_WEIGHTS, StudyResult, weight_grid
 
 if TYPE_CHECKING:  # for annotations only: no import at run time
@@ -59,18 +67,27 @@ URBAN_MAX = 12.0  # m/s: "urban" arcs and noisy arcs are at v <= 12 m/s
 HIGHWAY_MIN = 15.0  # m/s: "highway" arcs and noisy arcs are at v >= 15 m/s
 COLUMNS = (  # the table's columns (``envelope``)
     "set", "group", "variant", "plans", "deficit_before", "deficit_after", "worse", "max_move_m",
-    "p95_move_m", "max_dv_mps", "dade_m", "com_before", "com_after", "reverted",
+    "p95_move_m", "max_dv_mps", "dade_m", "ade_m", "com_before", "com_after", "reverted",
+    "ms_per_plan",
 )  # fmt: skip
-SCORES = ("deficit_before", "deficit_after", "worse", "moved", "dspeed", "dade", "com_before",
-          "com_after")  # fmt: skip
+SCORES = ("deficit_before", "deficit_after", "worse", "moved", "dspeed", "dade", "ade",
+          "com_before", "com_after")  # fmt: skip
 
-# name -> refine keywords (the turn-penalty variants of docs/objective.md and the do-no-harm
-# guard); each variant is one compiled call
-ENVELOPE_VARIANTS = {
+# name -> refine keywords applied to the study's ECO options (the turn-penalty variants of
+# docs/objective.md and the do-no-harm guard); each variant is one compiled call
+ECO_VARIANTS = {
     "paper": {"turn": "paper"},
     "scaled": {"turn": "scaled"},
     "none": {"turn": "none"},
     "paper+guard": {"turn": "paper", "guard": "deficit"},
+}
+# the study's default rows: ECO's variants, every config.PRESETS entry that is not one of them
+# by name (the presets "paper" and "scaled" are the default options with that turn penalty),
+# then Autoware's QP smoother end free and end pinned (studies.peers)
+ENVELOPE_VARIANTS = {
+    **ECO_VARIANTS,
+    **{k: v for k, v in peers.preset_rows().items() if k.removeprefix("eco:") not in ECO_VARIANTS},
+    **qp_smoother.PEERS,
 }
 
 
@@ -274,25 +291,49 @@ def _speeds(p, dt):
     return jnp.linalg.norm(jnp.diff(q, axis=-2), axis=-1) / dt
 
 
-@functools.partial(jax.jit, static_argnames=("eco", "com_limits"))
-def _run_variant(batches, *, eco: RefineConfig, com_limits):
-    """One variant over every batch ({N: (plans, history, mask, truth)}): per-plan scores."""
-    out = {}
-    dt, limits = eco.dt, eco.limits
-    for n, (plans, hist, mask, truth) in batches.items():
-        res = refine(plans, hist, mask, config=eco)
-        x = res.poses
-        out[n] = {
-            "deficit_before": metrics.deficit(plans, hist, mask, dt, limits),
-            "deficit_after": metrics.deficit(x, hist, mask, dt, limits),
-            "com_before": metrics.hugsim_comfort(plans, com_limits, dt),
-            "com_after": metrics.hugsim_comfort(x, com_limits, dt),
-            "moved": jnp.max(jnp.linalg.norm(x[..., :2] - plans[..., :2], axis=-1), axis=-1),
-            "dspeed": jnp.max(jnp.abs(_speeds(x, dt) - _speeds(plans, dt)), axis=-1),
-            "dade": metrics.delta_ade(x, plans, truth),
-            "status": res.status,
-        }
-    return out
+@functools.partial(jax.jit, static_argnames=("dt", "com_limits"))
+def _scores(plans, hist, mask, truth, x, limits, *, dt: float, com_limits: str) -> dict:
+    """Per-plan scores of one method's plans `x` (B, N, 3) (one compile per N, every variant)."""
+    return {
+        "deficit_before": metrics.deficit(plans, hist, mask, dt, limits),
+        "deficit_after": metrics.deficit(x, hist, mask, dt, limits),
+        "com_before": metrics.hugsim_comfort(plans, com_limits, dt),
+        "com_after": metrics.hugsim_comfort(x, com_limits, dt),
+        "moved": jnp.max(jnp.linalg.norm(x[..., :2] - plans[..., :2], axis=-1), axis=-1),
+        "dspeed": jnp.max(jnp.abs(_speeds(x, dt) - _speeds(plans, dt)), axis=-1),
+        "dade": metrics.delta_ade(x, plans, truth),
+        "ade": metrics.ade(x, truth),
+    }
+
+
+def _method(spec, base: RefineConfig) -> RefineConfig | AutowareQPConfig:
+    """A variant's method: ``refine`` keywords applied to `base`, a preset at `base`'s dt, dtype
+    and limits (``peers.at_study``), or Autoware's QP smoother as it is."""
+    if isinstance(spec, AutowareQPConfig):
+        return spec
+    if isinstance(spec, RefineConfig):
+        return peers.at_study(spec, base)
+    return base.replace(**spec)
+
+
+def _run_variant(batches: dict, method, config: EnvelopeConfig) -> tuple:
+    """One variant over every batch ({N: (plans, history, mask, truth)}): per-plan scores and
+    "status" (numpy, concatenated over N), and the variant's warm ms per plan over all of them."""
+    qp = isinstance(method, AutowareQPConfig)
+    limits = config.eco.limits if qp else method.limits
+    parts, total_ms, total = [], 0.0, 0
+    for plans, hist, mask, truth in batches.values():
+        if qp:
+            run = peers.smooth_timed(plans, method, config.eco.dt)
+        else:
+            run = peers.refine_timed(plans, hist, mask, method)
+        scores = _scores(plans, hist, mask, truth, run.poses, limits, dt=config.eco.dt,
+                         com_limits=config.com_limits)  # fmt: skip
+        parts.append({**scores, "status": run.status})
+        total_ms += run.ms_per_plan * len(plans)
+        total += len(plans)
+    per = {key: np.concatenate([np.asarray(p[key]) for p in parts]) for key in parts[0]}
+    return per, total_ms / total
 
 
 def _inputs(logs, config: EnvelopeConfig):
@@ -324,35 +365,42 @@ def envelope(
     Args:
         logs: loaded logs (``data.io.load_logs(dir, "*.npz")``) whose recorded futures are refined.
         config: the grid and settings.
-        variants: name -> ``refine`` keywords (default ``ENVELOPE_VARIANTS``), one compiled call
-            each.
+        variants: name -> ``refine`` keywords, a ``RefineConfig`` or an ``AutowareQPConfig``
+            (default ``ENVELOPE_VARIANTS``; see the module docstring), one compiled call each. QP
+            variants are left out, with a note, where ``config.eco.dt`` is not a whole multiple
+            of their time step.
 
     Returns:
         StudyResult "envelope". ``rows``: one per (set, group, variant) with plans, deficit
         before / after, fraction worse, max / p95 move (m), max speed change (m/s), mean dADE
-        (m), COM before / after and rows reverted (``COLUMNS``). ``arrays``: per-plan labels
-        (P,) ("set", "n", "cell", "speed", "lat_accel", "lon_accel", "profile", "log", "family",
-        "band", "turning"), per-plan scores (V, P) (``SCORES`` and "status"), "variants" (V,),
-        and grids over the perfect arcs
+        and ADE (m), COM before / after, rows reverted and ms per plan (``COLUMNS``).
+        ``arrays``: per-plan labels (P,) ("set", "n", "cell", "speed", "lat_accel",
+        "lon_accel", "profile", "log", "family", "band", "turning"), per-plan scores (V, P)
+        (``SCORES`` and "status"), "variants" (V,), "ms_per_plan" (V,), and grids over the
+        perfect arcs
         (V, len(ns), len(lon_accels), len(speeds), len(lat_accels)), NaN where infeasible:
         "grid_<score>" and "grid_noisy_<score>" (means over profiles and samples).
     """
+    given = len(variants)
+    variants = {
+        name: spec
+        for name, spec in variants.items()
+        if not isinstance(spec, AutowareQPConfig) or peers.qp_fits(spec, config.eco.dt)
+    }
+    left_out = peers.qp_note(config.eco.dt) if len(variants) < given else ()
     names = tuple(variants)
     with precision(config.eco.dtype):
         batches, lab = _inputs(logs, config)
-        per = {}
+        per, ms = {}, []
         for name in names:
-            eco = config.eco.replace(**variants[name])
-            out = _run_variant(batches, eco=eco, com_limits=config.com_limits)
-            per[name] = {
-                key: np.concatenate([np.asarray(out[n][key]) for n in config.ns])
-                for key in out[config.ns[0]]
-            }
+            per[name], t = _run_variant(batches, _method(variants[name], config.eco), config)
+            ms.append(t)
     arrays = dict(lab)
     for key in per[names[0]]:
         arrays[key] = np.stack([per[v][key] for v in names])
     arrays["worse"] = arrays["deficit_after"] > arrays["deficit_before"]
     arrays["variants"] = np.asarray(names)
+    arrays["ms_per_plan"] = np.asarray(ms)
     arrays.update(_grids(arrays, config))
     rows = [
         (st, group, name) + _summary(arrays, sel, i)
@@ -361,7 +409,7 @@ def envelope(
     ]
     return StudyResult(
         "envelope", COLUMNS, rows, arrays, dataclasses.asdict(config), weight_grid(PAPER_WEIGHTS),
-        _notes(arrays, config),
+        left_out + _notes(arrays, config),
     )  # fmt: skip
 
 
@@ -424,9 +472,11 @@ def _summary(arrays: dict, sel: np.ndarray, i: int) -> tuple:
         float(np.percentile(moved, 95)),
         float(np.max(arrays["dspeed"][i, sel])),
         float(np.mean(arrays["dade"][i, sel])),
+        float(np.mean(arrays["ade"][i, sel])),
         float(np.mean(arrays["com_before"][i, sel])),
         float(np.mean(arrays["com_after"][i, sel])),
         int(np.sum(arrays["status"][i, sel] == HARMFUL)),
+        float(arrays["ms_per_plan"][i]),
     )
 
 

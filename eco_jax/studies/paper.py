@@ -14,7 +14,8 @@ Studies (ECO paper):
     ``multi_sample``       Fig. 3b: per-index violation rate of one sample, of the per-index mean of
                            the S samples, and of one sample after ECO
     ``boundary_ablation``  Table II: the four (start, end) variants, stacked as masks, one solve
-    ``operator_ladder``    Fig. 6: ``operators`` vs ECO under the same boundary conditions
+    ``operator_ladder``    Fig. 6: ``operators`` and Autoware's QP smoother vs ECO and its presets
+                           (``peers``), ADE and time per plan beside each
     ``deficit_law``        Fig. 5: base deficit vs improvement across ``emulate.PROFILES``, Spearman
 
 Every study returns a ``StudyResult``: numpy arrays, a tidy table (one row per cell / variant /
@@ -31,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import emulate, metrics, operators, solvers
+from .. import emulate, metrics, operators, qp_smoother, solvers
 from .._types import ArrayLike
 from ..boundary import ENDS, STARTS, Boundary, make_problem
 from ..config import RefineConfig
@@ -40,7 +41,9 @@ from ..cost import Weights
 from ..data.logs import windows_from_log
 from ..refine import precision, refine
 from ..trajectory import DEFAULT_DT
+from . import peers
 from .correlation import spearman
+from .timing import warm_ms_per_plan
 
 if TYPE_CHECKING:  # for annotations only: no import at run time
     from collections.abc import Sequence
@@ -418,7 +421,10 @@ def boundary_ablation(
     )
 
 
-OPERATOR_NAMES = ("raw", "spline", "savgol", "moving_average", "bicycle", "ensemble", "eco")
+BASELINES = ("spline", "savgol", "moving_average", "bicycle", "ensemble")  # _apply_operators
+OPERATOR_NAMES = (  # the ladder's rows; the "eco:<preset>" rows follow config.PRESETS
+    ("raw",) + BASELINES + peers.QP_NAMES + ("eco",) + tuple(peers.preset_rows())
+)
 
 
 @functools.partial(jax.jit, static_argnames=("dt",))
@@ -468,6 +474,46 @@ def _tracker_cost(plans: jax.Array, speed: jax.Array, dt: float) -> jax.Array:
     return jax.lax.map(lambda a: one(*a), (flat, v), batch_size=64).reshape(plans.shape[:3])
 
 
+def _ladder_methods(inputs: StudyInputs, config: StudyConfig, weights: Weights, plans) -> dict:
+    """Every row's method on the (W, S, N, 3) plans: {name: ``peers.Timed``}, in row order.
+
+    The five baselines share one compiled call (``_apply_operators``): each of their rows shows
+    that call's warm time per plan divided by five; "raw" runs nothing (NaN).
+    """
+    dtype, dt = plans.dtype, config.eco.dt
+    h, m = _broadcast(inputs, plans.shape[:2], dtype)
+    count = plans.shape[0] * plans.shape[1]
+    args = (
+        plans,
+        jnp.asarray(inputs.history, dtype),
+        jnp.asarray(inputs.history_mask),
+        jnp.asarray(inputs.origin, dtype),
+        jnp.asarray(inputs.t_now, dtype),
+    )
+    base, ms = warm_ms_per_plan(_apply_operators, *args, plans=len(BASELINES) * count, dt=dt)
+    ok = jnp.zeros(plans.shape[:2], jnp.int32)
+    methods = {"raw": peers.Timed(plans, ok, float("nan"))}
+    methods |= {name: peers.Timed(base[i], ok, ms) for i, name in enumerate(BASELINES)}
+    for name, qp in qp_smoother.PEERS.items():
+        if peers.qp_fits(qp, dt):
+            methods[name] = peers.smooth_timed(plans, qp, dt)
+    methods["eco"] = peers.refine_timed(plans, h, m, config.eco.replace(weights=weights))
+    for name, preset in peers.preset_rows().items():
+        methods[name] = peers.refine_timed(plans, h, m, peers.at_study(preset, config.eco))
+    return methods
+
+
+def _ladder_notes(methods: dict, dt: float) -> tuple:
+    """The QP rows left out (if so), and which preset the configured "eco" row is (if one)."""
+    same = [
+        name
+        for name in peers.preset_rows()
+        if np.array_equal(np.asarray(methods["eco"].poses), np.asarray(methods[name].poses))
+    ]
+    alias = (f"eco (the configured ECO) refines every plan as {same[0]} does",) if same else ()
+    return peers.qp_note(dt) + alias
+
+
 def operator_ladder(
     inputs: StudyInputs,
     config: StudyConfig = StudyConfig(),
@@ -475,50 +521,61 @@ def operator_ladder(
     *,
     plans: ArrayLike | None = None,
 ) -> StudyResult:
-    """Every baseline operator and ECO on the same plans, same boundary conditions.
+    """Every baseline operator, Autoware's QP smoother and ECO on the same plans.
 
-    The baselines run in one compiled call (``_apply_operators``), ECO in one ``refine`` call.
-    Temporal ensembling needs consecutive windows: use ``stride == dt``.
+    Rows (``OPERATOR_NAMES``): the raw plans, the five baselines (``operators``, ECO's boundary
+    conditions, one compiled call), Autoware's QP smoother end free and end pinned
+    (``qp_smoother.smooth``; no history; left out where dt is not a multiple of 0.1 s, with a
+    note), "eco" (``config.eco`` with `weights`: what the CLI's ECO options say) and one
+    "eco:<name>" row per ``config.PRESETS`` entry (``peers.at_study``). Temporal ensembling
+    needs consecutive windows: use ``stride == dt``.
 
     Args:
         inputs: windows (``study_inputs``).
         config: settings.
-        weights: ECO's weights (default the paper's).
+        weights: the "eco" row's weights (default the paper's); the presets carry their own.
         plans: None (default: ``emulate`` samples of ``config.profile``) or (W, S, N, 3)
             plans to study instead, e.g. a learned policy's (``policies.plans_for``).
 
     Returns:
-        StudyResult, one row per operator (deficit, COM, dADE, dFDE, and the tracker cost: HUGSIM's
-        iLQR objective of following the plan from the logged speed, steering 0); arrays (O, W, S).
+        StudyResult, one row per operator: deficit, COM, ADE to the recorded future (m), dADE,
+        dFDE, the tracker cost (HUGSIM's iLQR objective of following the plan from the logged
+        speed, steering 0) and ms_per_plan: the warm time per plan of the row's own call
+        (``peers``; the baselines' shared call divided by five, NaN for "raw"); arrays (O, W, S)
+        in row order, "operators" (O,) and "ms_per_plan" (O,).
     """
     with precision(config.eco.dtype):
         plans = _plans(inputs, config, plans)
-        w, s = plans.shape[:2]
-        h, m = _broadcast(inputs, (w, s), plans.dtype)
-        dtype = plans.dtype
-        base = _apply_operators(
-            plans,
-            jnp.asarray(inputs.history, dtype),
-            jnp.asarray(inputs.history_mask),
-            jnp.asarray(inputs.origin, dtype),
-            jnp.asarray(inputs.t_now, dtype),
-            dt=config.eco.dt,
-        )
-        eco = refine(plans, h, m, config=config.eco, weights=weights).poses
-        out = jnp.concatenate([plans[None], base, eco[None]])
-        x0 = jnp.broadcast_to(plans, out.shape)
-        hv, mv = _broadcast(inputs, out.shape[:3], dtype)
-        arrays = _np(_scores(x0, out, hv, mv, inputs.future, config))
-        speed = jnp.broadcast_to(_window_speed(inputs, config.eco.dt, dtype)[:, None], (w, s))
-        arrays["tracker_cost"] = np.asarray(_tracker_cost(out, speed, config.eco.dt))
-    keys = ("deficit_after", "com_after", "dade", "dfde", "tracker_cost")
+        methods = _ladder_methods(inputs, config, weights, plans)
+        names = tuple(methods)
+        out = jnp.stack([methods[name].poses for name in names])
+        arrays = _ladder_scores(inputs, config, plans, out)
+    arrays["operators"] = np.asarray(names)
+    arrays["ms_per_plan"] = np.asarray([methods[name].ms_per_plan for name in names])
+    keys = ("deficit_after", "com_after", "ade", "dade", "dfde", "tracker_cost")
     rows = [
-        (name,) + tuple(_mean(arrays[k][i]) for k in keys) for i, name in enumerate(OPERATOR_NAMES)
+        (name,) + tuple(_mean(arrays[k][i]) for k in keys) + (float(arrays["ms_per_plan"][i]),)
+        for i, name in enumerate(names)
     ]
-    columns = ("operator", "deficit", "com", "dade_m", "dfde_m", "tracker_cost")
+    columns = ("operator", "deficit", "com", "ade_m", "dade_m", "dfde_m", "tracker_cost")
     return StudyResult(
-        "operators", columns, rows, arrays, dataclasses.asdict(config), weight_grid(weights)
-    )
+        "operators", columns + ("ms_per_plan",), rows, arrays, dataclasses.asdict(config),
+        weight_grid(weights), _ladder_notes(methods, config.eco.dt),
+    )  # fmt: skip
+
+
+def _ladder_scores(inputs: StudyInputs, config: StudyConfig, plans, out) -> dict:
+    """Per-plan scores (O, W, S) of the ladder's (O, W, S, N, 3) outputs of (W, S, N, 3) plans."""
+    dtype = plans.dtype
+    w, s = plans.shape[:2]
+    x0 = jnp.broadcast_to(plans, out.shape)
+    hv, mv = _broadcast(inputs, out.shape[:3], dtype)
+    arrays = _np(_scores(x0, out, hv, mv, inputs.future, config))
+    g = jnp.broadcast_to(jnp.asarray(inputs.future, dtype)[:, None], out.shape)
+    arrays["ade"] = np.asarray(metrics.ade(out, g))
+    speed = jnp.broadcast_to(_window_speed(inputs, config.eco.dt, dtype)[:, None], (w, s))
+    arrays["tracker_cost"] = np.asarray(_tracker_cost(out, speed, config.eco.dt))
+    return arrays
 
 
 def deficit_law(
