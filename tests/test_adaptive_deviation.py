@@ -124,3 +124,22 @@ def test_refiner_and_float32_agree(plans):
 def test_bad_deviation_names_the_field():
     with pytest.raises(ValueError, match="deviation"):
         eco.RefineConfig(deviation="scale")
+
+
+def test_gradient_through_the_adaptive_weights_matches_finite_differences(x64, plans):
+    """w_d depends on the plan: jax.grad of a refined waypoint includes that path."""
+    import jax
+    import jax.numpy as jnp
+
+    sets, h, m = plans
+    x, h, m = (jnp.asarray(a[4:8]) for a in (sets["iid"], h, m))
+    cfg = eco.RefineConfig(turn="scaled", deviation="adaptive")
+
+    def f(p):
+        return jnp.sum(eco.refine(p, h, m, config=cfg).poses[:, 2, :2] ** 2)
+
+    g = jax.grad(f)(x)
+    for i, j, c in ((1, 1, 0), (2, 3, 1), (0, 0, 2)):
+        e = jnp.zeros_like(x).at[i, j, c].set(1e-6)
+        fd = (f(x + e) - f(x - e)) / 2e-6
+        np.testing.assert_allclose(float(g[i, j, c]), float(fd), rtol=1e-4, atol=1e-6)

@@ -84,7 +84,7 @@ def test_score_has_a_row_per_method_equal_to_its_plans(sample):
     assert rows[-1][report.COLUMNS.index("ade_m")] == got["ade_autoware_qp_pinned"]
     text = report.format_report(rows).splitlines()
     assert text[0].split() == ["policy", *report.COLUMNS[1:]]
-    assert [ln.split()[1] for ln in text[2:-1]] == ["raw", *methods]
+    assert [ln.split()[1] for ln in text if ln.startswith("noisy ")] == ["raw", *methods]
     assert text[2].split()[-1] == "-"  # raw plans: no method time
 
 
