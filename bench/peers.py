@@ -26,7 +26,6 @@ warm ms per plan (second call over the set's batch).
 import argparse
 import platform
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -42,6 +41,7 @@ from eco_jax.data import io  # noqa: E402
 from eco_jax.policies.features import is_eval_log  # noqa: E402
 from eco_jax.studies import paper  # noqa: E402
 from eco_jax.studies.envelope import arc_poses  # noqa: E402
+from eco_jax.studies.timing import warm_ms_per_plan  # noqa: E402
 from eco_jax.trajectory import headings_from_positions, wrap  # noqa: E402
 
 DT = 0.5
@@ -144,10 +144,7 @@ def scores(x, x0, h, m, truth) -> dict:
 def timed(fn, x, h, m):
     if fn is None:
         return x, float("nan")
-    jax.block_until_ready(fn(x, h, m))
-    start = time.perf_counter()
-    out = jax.block_until_ready(fn(x, h, m))
-    return out, 1e3 * (time.perf_counter() - start) / len(x)
+    return warm_ms_per_plan(fn, x, h, m, plans=len(x))
 
 
 def kind_rows(kind, plans, inputs, fns) -> list:

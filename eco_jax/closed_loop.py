@@ -364,7 +364,7 @@ def _step(scene, key, profile, smooth, config, route: _Route, c: _Carry, j) -> _
     """One control step of ``run_episode``: plan, score the plan, drive, accumulate."""
     dtype = scene.ego.dtype
     plan, future, turning = _plan(scene, key, profile, smooth, config, route, c, j)
-    ade = jnp.mean(jnp.linalg.norm(plan[:, :2] - future[:, :2], axis=-1))
+    ade = openloop.ade(plan[:, :2], future[:, :2])
     nc, ttc, com = _plan_scores(plan, c.state[:3], route.buf_t[j], scene, config)
     nxt, tau_n, collided, off_route, completed, timeout, progress = _drive(
         scene, plan, config, route, c, j
@@ -730,7 +730,7 @@ def burden_replay(
     Returns:
         BurdenReplay with P = windows x samples plans.
     """
-    from .studies import peers as study_methods
+    from .studies import peers
 
     hist, mask, fut, state = _replay_windows(logs, n=n, k=k, stride=stride)
     plans = emulate.emulate_batch(
@@ -739,7 +739,7 @@ def burden_replay(
     plans = np.asarray(plans).reshape(-1, n, 3)
     rep = lambda a: np.repeat(a, samples, axis=0)  # noqa: E731
     hist, mask, state, fut = rep(hist), rep(mask), rep(state), rep(fut)
-    methods = study_methods.side_by_side(eco, dt=PLAN_DT) if methods is None else methods
+    methods = peers.side_by_side(eco, dt=PLAN_DT) if methods is None else methods
     dtype = jnp.asarray(state).dtype
     v, d = jnp.asarray(state[:, 3], dtype), jnp.asarray(state[:, 4], dtype)
     track = jax.jit(
@@ -753,7 +753,7 @@ def burden_replay(
 
     tracked, burdens, ms = {"base": plans}, {}, {}
     for name, method in methods.items():
-        run = study_methods.apply(method, plans, hist, mask, dt=PLAN_DT)
+        run = peers.apply(method, plans, hist, mask, dt=PLAN_DT)
         tracked[name], ms[name] = np.asarray(run.poses), run.ms_per_plan
         burdens[name] = to_np(tracked[name])
     ade = {name: np.asarray(openloop.ade(p, fut)) for name, p in tracked.items()}

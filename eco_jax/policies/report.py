@@ -119,10 +119,10 @@ def score(
         ...); "smoothed":
         {name: (W, S, N, 3)} each method's plans; "refined": the "eco" method's (if any).
     """
-    from ..studies import peers as study_methods
+    from ..studies import peers
 
     dt = eco.dt
-    methods = study_methods.side_by_side(eco, dt=dt) if methods is None else methods
+    methods = peers.side_by_side(eco, dt=dt) if methods is None else methods
     plans = np.asarray(plans, np.float64)
     w, s = plans.shape[:2]
     h = np.broadcast_to(inputs.history[:, None], (w, s) + inputs.history.shape[1:])
@@ -131,7 +131,7 @@ def score(
         out = dict(_scores(plans, inputs, h, m, dt), ms_per_plan=math.nan)
         smoothed = {}
         for name, method in methods.items():
-            run = study_methods.apply(method, plans, h, m, dt=dt)
+            run = peers.apply(method, plans, h, m, dt=dt)
             smoothed[name] = np.asarray(run.poses)
             cols = dict(_scores(smoothed[name], inputs, h, m, dt), ms_per_plan=run.ms_per_plan)
             out.update({f"{c}_{name}": v for c, v in cols.items()})
@@ -176,10 +176,10 @@ def heldout_report(
         (rows, plans): rows as tuples in COLUMNS order, per policy ("recorded" first) one per
         method ("raw" first); plans {name: (W, S, N, 3)} the policies' raw plans.
     """
-    from ..studies import peers as study_methods
+    from ..studies import peers
 
     dt = eco.dt
-    methods = study_methods.side_by_side(eco, dt=dt) if methods is None else methods
+    methods = peers.side_by_side(eco, dt=dt) if methods is None else methods
     inputs = eval_inputs(logs, k=k, n=n, dt=dt)
     rec = score(inputs.future[:, None], inputs, eco=eco, methods=methods)
     rows, plans = report_rows("recorded", rec, methods), {}

@@ -319,14 +319,10 @@ def _method(spec, base: RefineConfig) -> RefineConfig | AutowareQPConfig:
 def _run_variant(batches: dict, method, config: EnvelopeConfig) -> tuple:
     """One variant over every batch ({N: (plans, history, mask, truth)}): per-plan scores and
     "status" (numpy, concatenated over N), and the variant's warm ms per plan over all of them."""
-    qp = isinstance(method, AutowareQPConfig)
-    limits = config.eco.limits if qp else method.limits
+    limits = config.eco.limits if isinstance(method, AutowareQPConfig) else method.limits
     parts, total_ms, total = [], 0.0, 0
     for plans, hist, mask, truth in batches.values():
-        if qp:
-            run = peers.smooth_timed(plans, method, config.eco.dt)
-        else:
-            run = peers.refine_timed(plans, hist, mask, method)
+        run = peers.apply(method, plans, hist, mask, dt=config.eco.dt)
         scores = _scores(plans, hist, mask, truth, run.poses, limits, dt=config.eco.dt,
                          com_limits=config.com_limits)  # fmt: skip
         parts.append({**scores, "status": run.status})

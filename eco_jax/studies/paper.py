@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import emulate, metrics, operators, qp_smoother, solvers
+from .. import emulate, metrics, operators, solvers
 from .._types import ArrayLike
 from ..boundary import ENDS, STARTS, Boundary, make_problem
 from ..config import RefineConfig
@@ -494,12 +494,9 @@ def _ladder_methods(inputs: StudyInputs, config: StudyConfig, weights: Weights, 
     ok = jnp.zeros(plans.shape[:2], jnp.int32)
     methods = {"raw": peers.Timed(plans, ok, float("nan"))}
     methods |= {name: peers.Timed(base[i], ok, ms) for i, name in enumerate(BASELINES)}
-    for name, qp in qp_smoother.PEERS.items():
-        if peers.qp_fits(qp, dt):
-            methods[name] = peers.smooth_timed(plans, qp, dt)
-    methods["eco"] = peers.refine_timed(plans, h, m, config.eco.replace(weights=weights))
-    for name, preset in peers.preset_rows().items():
-        methods[name] = peers.refine_timed(plans, h, m, peers.at_study(preset, config.eco))
+    sides = peers.side_by_side(config.eco.replace(weights=weights), dt=dt)
+    for name in sorted(sides, key=lambda n: n not in peers.QP_NAMES):  # the QP rows first
+        methods[name] = peers.apply(sides[name], plans, h, m, dt=dt)
     return methods
 
 
