@@ -76,8 +76,10 @@ nav:
   - Datasets:
       - Refining a recorded dataset: datasets.md
       - Dataset format: dataset_format.md
+      - ECO inside your own Ray pipeline: ray.md
       - Emulated policy profiles: profiles.md
   - Simulators: simulators.md
+  - PyTorch: torch.md
   - Studies, controller, gradients: studies.md
   - Learned policies: learned-policies.md
   - Solver: solver.md
@@ -94,6 +96,7 @@ nav:
       - Closed loop: notebooks/closed_loop.ipynb
       - Learned policies: notebooks/learned_policies.ipynb
       - Validity envelope: notebooks/envelope.ipynb
+      - Training a PyTorch planner through ECO: notebooks/torch_training.ipynb
   - Dependencies and upgrades: dependencies.md
   - Layout and tests: layout.md
   - API reference:
@@ -112,6 +115,7 @@ nav:
       - eco_jax.data.io: api/data.io.md
       - eco_jax.adapters: api/adapters.md
       - eco_jax.serve: api/serve.md
+      - eco_jax.torch: api/torch.md
       - eco_jax.closed_loop: api/closed_loop.md
       - eco_jax.tune: api/tune.md
       - eco_jax.studies: api/studies.md

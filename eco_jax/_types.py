@@ -22,13 +22,46 @@ Mask = Bool[Array, "M"]
 REAL_KINDS = "iuf"  # numpy dtype kinds of a real numeric array: int, unsigned int, float
 
 
+def foreign_array(x, name: str):
+    """An array of another library (a torch tensor, say) as numpy through ``__array__``, or, where
+    that fails (a GPU tensor), as a JAX array through ``__dlpack__``.
+
+    Raises:
+        ValueError: neither works, naming the argument, its type and how to convert it (a torch
+            tensor that requires grad: ``eco_jax.torch.refine`` differentiates through ECO).
+    """
+    kind = f"{type(x).__module__}.{type(x).__qualname__}"
+    errors = []
+    for attr, convert in (("__array__", np.asarray), ("__dlpack__", _from_dlpack)):
+        if hasattr(x, attr):
+            try:
+                return convert(x)
+            except (RuntimeError, TypeError, ValueError, BufferError) as e:
+                errors.append(f"{attr}: {e}")
+    why = "; ".join(errors) or "it has neither __array__ nor __dlpack__"
+    hint = "pass a numpy or JAX array"
+    if kind.startswith("torch."):
+        hint = (
+            "use eco_jax.torch.refine for torch tensors (gradients included), "
+            "or pass t.detach().cpu().numpy()"
+        )
+    raise ValueError(f"{name} is a {kind} that could not be read as an array ({why}): {hint}")
+
+
+def _from_dlpack(x):
+    import jax.dlpack  # noqa: PLC0415 - only for foreign arrays
+
+    return jax.dlpack.from_dlpack(x)
+
+
 def check_real(x, name: str, *, mask: bool = False):
     """Return `x` if it is a real numeric array; else raise ValueError naming the argument.
 
-    Arrays (numpy, JAX, tracers) are checked by dtype only, which is static, so the check is
-    free under ``jax.jit`` and costs well under a microsecond on concrete arrays; Python ints and
-    floats pass; anything else (nested lists, None, strings) goes through ``np.asarray`` first,
-    and `x` comes back as that numpy array.
+    Arrays of another library (torch, cupy: a dtype numpy does not know) are first read
+    through ``foreign_array``. Arrays (numpy, JAX, tracers) are checked by dtype only, which is
+    static, so the check is free under ``jax.jit`` and costs well under a microsecond on
+    concrete arrays; Python ints and floats pass; anything else (nested lists, None, strings)
+    goes through ``np.asarray`` first, and `x` comes back as that numpy array.
 
     Args:
         x: the value to check.
@@ -36,13 +69,17 @@ def check_real(x, name: str, *, mask: bool = False):
         mask: also accept bool (a mask, cast to bool by its user).
 
     Returns:
-        `x` unchanged, or as a numpy array when it was a Python sequence.
+        `x` unchanged, or as a numpy array when it was a Python sequence or a foreign array
+        (a JAX array when only ``__dlpack__`` could read it).
 
     Raises:
         ValueError: `x` is ragged, or its dtype is object, string, complex or (unless `mask`)
             bool.
     """
     dtype = getattr(x, "dtype", None)
+    if dtype is not None and not isinstance(dtype, np.dtype) and not hasattr(dtype, "kind"):
+        x = foreign_array(x, name)  # torch, cupy, ...: a dtype numpy does not know
+        dtype = x.dtype
     if dtype is None:
         if isinstance(x, int | float) and (mask or not isinstance(x, bool)):
             return x
@@ -74,4 +111,5 @@ __all__ = [
     "Scalar",
     "ScalarLike",
     "check_real",
+    "foreign_array",
 ]

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from . import helpers
+
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 CELL_TIMEOUT = 300  # s, per cell (a notebook takes well under a minute on an idle 2-core machine)
 
@@ -20,7 +22,7 @@ def test_every_notebook_is_listed():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_executes(path, x64, tmp_path):
+def test_notebook_executes(path, x64, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
@@ -28,6 +30,9 @@ def test_notebook_executes(path, x64, tmp_path):
     book = nbformat.read(path, as_version=4)
     assert all(not c.get("outputs") for c in book.cells if c.cell_type == "code"), "stored outputs"
     assert book.metadata["kernelspec"]["name"] == "python3"
+    if path.stem == "torch_training":
+        pytest.importorskip("torch")
+    monkeypatch.setenv("ECO_JAX_LOGS", str(helpers.SHARED_LOGS))  # where a notebook trains
     client = nbclient.NotebookClient(
         book,
         timeout=CELL_TIMEOUT,
