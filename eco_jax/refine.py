@@ -175,8 +175,10 @@ def precision(dtype):
 def program_args(plans, history, history_mask, weights, dtype, dt, limits) -> tuple:
     """The array arguments of ``batch_program`` (plans, history, history_mask, weights, dt,
     limits), cast to `dtype`: what ``refine`` compiles for (bench/compile_time.py stages it)."""
-    # host-side conversion for concrete inputs: the jit call then transfers everything at once
-    xp = np if isinstance(plans, np.ndarray) else jnp
+    # host-side conversion for concrete inputs (numpy, or JAX arrays in host memory, read as
+    # numpy views): the jit call then transfers everything at once. Eager jnp casts cost about
+    # 0.2 ms each, and made a B = 1 refine of JAX arrays 3x slower than of numpy arrays.
+    xp = np if isinstance(plans, np.ndarray) or _on_host(plans) else jnp
     plans = xp.asarray(plans, dtype)
     history = xp.zeros((0, 3), dtype) if history is None else xp.asarray(history, dtype)
     if history_mask is None:
@@ -232,6 +234,14 @@ def padded(flat: Flat, start: int, size: int) -> Flat:
     return Flat(*(rows(a) for a in flat[:3]), cost.Weights(*(rows(v) for v in flat.weights)))
 
 
+def _on_host(x) -> bool:
+    """A concrete JAX array on one CPU device: numpy can view it without a copy."""
+    if not isinstance(x, jax.Array) or _checks.is_traced(x):
+        return False
+    devices = x.sharding.device_set
+    return len(devices) == 1 and next(iter(devices)).platform == "cpu"
+
+
 def _sharded(plans) -> bool:
     """True for a jax array laid out over more than one device (``stream``'s mesh): refine then
     keeps the caller's shapes and layout instead of padding into a bucket on the host."""
@@ -268,7 +278,7 @@ def _refine(plans, history, history_mask, config: RefineConfig, dtype) -> Refine
 
     out = solve_bucketed(flatten(*args[:4]), solve)
     out = RefineResult(*(a.reshape(batch + a.shape[1:]) for a in out))
-    return out if isinstance(plans, np.ndarray) else RefineResult(*map(jnp.asarray, out))
+    return out if isinstance(plans, np.ndarray) else RefineResult(*jax.device_put(tuple(out)))
 
 
 @jax.jit(static_argnames=("boundary", "config", "turn", "deviation", "guard"))

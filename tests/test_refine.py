@@ -113,6 +113,11 @@ def test_jax_arrays_in_jax_arrays_out(real):
     plans, h, m, _ = real
     res = eco.refine(jnp.asarray(plans[:2]), jnp.asarray(h[:2]), jnp.asarray(m[:2]))
     assert isinstance(res.plan, jax.Array) and isinstance(res.objective, jax.Array)
+    # CPU arrays take the numpy path's host-side preparation: the same results bit for bit
+    ref = eco.refine(plans[:2], h[:2], m[:2])
+    for name, a, b in zip(res._fields, res, ref, strict=True):
+        assert a.dtype == b.dtype, name
+        np.testing.assert_array_equal(np.asarray(a), b, err_msg=name)
 
 
 def test_failed_solve_returns_unmodified_plan(real, monkeypatch):
