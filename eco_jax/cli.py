@@ -144,6 +144,17 @@ def _parse_weights(text: str):
     return Weights(*values)
 
 
+def _parse_shard(text: str) -> tuple[int, int] | None:
+    """``--shard I/N`` as (I, N); None for 0/1 (one shard: the unsharded run)."""
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        i, n = -1, 0
+    if not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"--shard takes I/N with 0 <= I < N, got {text!r}")
+    return None if n == 1 else (i, n)
+
+
 def cmd_refine(args) -> int:
     """Refine a plan dataset IN into the output directory OUT (chunked, resumable)."""
     from . import runtime
@@ -163,6 +174,7 @@ def cmd_refine(args) -> int:
     from tqdm import tqdm
 
     from . import stream
+    from .data import io
 
     options = stream.RefineOptions(
         config=_refine_config(args), chunk_size=args.chunk_size, n=args.n, dt=args.dt
@@ -170,8 +182,30 @@ def cmd_refine(args) -> int:
     devices = jax.local_devices()[: args.devices] if args.devices else jax.local_devices()
     if args.workers > 1:
         devices = None  # each worker refines on its one device
-    src_rows = _count_rows(args.input)
-    bar = tqdm(total=src_rows, unit="plan", unit_scale=True, smoothing=0.1, disable=args.quiet)
+    try:
+        span = stream.shard_span(io.PlanSource(args.input).num_rows, args.chunk_size, args.shard)
+    except ValueError as e:
+        print(f"eco-jax refine: error: {e}", file=sys.stderr)
+        return 2
+    bar = tqdm(total=span.stop - span.start, unit="plan", unit_scale=True, smoothing=0.1,
+               disable=args.quiet)  # fmt: skip
+    on_part = _progress(bar)
+    try:
+        summary = stream.run(
+            args.input, args.output, options, devices=devices, on_part=on_part,
+            workers=args.workers, worker_threads=threads, shard=args.shard,
+        )  # fmt: skip
+    except (ValueError, io.OutputLocked) as e:
+        bar.close()
+        print(f"eco-jax refine: error: {e}", file=sys.stderr)
+        return 3 if isinstance(e, io.OutputLocked) else 2
+    bar.close()
+    _print_refine_summary(args, summary, threads, pool_set, devices, span)
+    return 0
+
+
+def _progress(bar):
+    """``on_part`` for ``stream.run`` / ``stream.merge``: advance `bar`, count resumed parts."""
     resumed = [0]
 
     def on_part(index, rows, was_done):
@@ -180,22 +214,28 @@ def cmd_refine(args) -> int:
             bar.set_postfix(resumed_parts=resumed[0], refresh=False)
         bar.update(rows)
 
-    try:
-        summary = stream.run(
-            args.input, args.output, options, devices=devices, on_part=on_part,
-            workers=args.workers, worker_threads=threads,
-        )  # fmt: skip
-    except ValueError as e:
-        bar.close()
-        print(f"eco-jax refine: error: {e}", file=sys.stderr)
-        return 2
-    bar.close()
-    _print_refine_summary(args, summary, threads, pool_set, devices)
-    return 0
+    return on_part
 
 
-def _print_refine_summary(args, summary, threads, pool_set: bool, devices) -> None:
-    print(f"eco-jax refine: {summary.rows} rows -> {args.output} ({summary.parts} parts)")
+def _print_refine_summary(args, summary, threads, pool_set: bool, devices, span) -> None:
+    if args.shard is None:
+        print(f"eco-jax refine: {summary.rows} rows -> {args.output} ({summary.parts} parts)")
+    else:
+        i, n = args.shard
+        first, last = span.parts.start, span.parts.stop - 1
+        share = f"parts {first}-{last}" if len(span.parts) else "no parts"
+        print(
+            f"eco-jax refine: shard {i}/{n}: {summary.rows} rows -> {args.output} ({share}, "
+            f"{summary.parts} parts)"
+        )
+        state = (
+            "complete: _summary.json written"
+            if summary.complete
+            else (
+                "incomplete: other shards' parts are missing (the last shard writes _summary.json)"
+            )
+        )
+        print(f"  output               {state}")
     pool = "XLA default" if threads is None else f"{threads} thread" + "s" * (threads > 1)
     if args.workers > 1:
         print(f"  workers              {args.workers} processes, CPU pool {pool} each")
@@ -212,16 +252,12 @@ def _print_refine_summary(args, summary, threads, pool_set: bool, devices) -> No
     )
 
 
-def _count_rows(path) -> int:
-    from .data import io
-
-    return io.PlanSource(path).num_rows
-
-
 def _add_refine(sub) -> None:
     p = sub.add_parser("refine", help="refine a recorded plan dataset (chunked, resumable)")
-    p.add_argument("input", help="dataset: .npz, .parquet, or a directory of .parquet files")
-    p.add_argument("output", help="output directory of part-*.parquet files")
+    p.add_argument(
+        "input", help="dataset: .npz, .parquet, or a directory of .parquet files (or a URI)"
+    )
+    p.add_argument("output", help="output directory of part-*.parquet files (or a URI)")
     p.add_argument("--chunk-size", type=int, default=4096, help="rows per chunk and output part")
     p.add_argument("--weights", type=_parse_weights, default="3,8,0.05", help="w_s,w_c,w_d")
     p.add_argument("--start", choices=("history", "first_waypoint"), default="history")
@@ -244,9 +280,51 @@ def _add_refine(sub) -> None:
         default=1,
         help="XLA CPU thread pool of each process (default 1, measured fastest; 0: XLA's own)",
     )
+    p.add_argument(
+        "--shard",
+        type=_parse_shard,
+        default=None,
+        metavar="I/N",
+        help="refine only shard I of N (contiguous whole parts); the N shards, into one OUT or "
+        "joined by `eco-jax merge`, give the unsharded output byte for byte",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _variant_options(p)
     p.set_defaults(func=cmd_refine)
+
+
+def cmd_merge(args) -> int:
+    """Join the shard outputs OUT... of one `eco-jax refine --shard I/N` run into --into."""
+    from tqdm import tqdm
+
+    from . import stream
+    from .data import io
+
+    bar = tqdm(unit="part", disable=args.quiet)
+    try:
+        summary = stream.merge(args.outputs, args.into, on_part=lambda i, rows, done: bar.update())
+    except (ValueError, io.OutputLocked) as e:
+        bar.close()
+        print(f"eco-jax merge: error: {e}", file=sys.stderr)
+        return 3 if isinstance(e, io.OutputLocked) else 2
+    bar.close()
+    copied = summary.parts - summary.parts_resumed
+    print(
+        f"eco-jax merge: {len(args.outputs)} outputs -> {args.into}: {summary.rows} rows, "
+        f"{summary.parts} parts ({copied} copied, {summary.parts_resumed} already there)"
+    )
+    print(f"  status               {summary.status}")
+    print(f"  bad rows             {summary.bad_rows} {summary.bad_reasons}")
+    print(f"  wall time            {summary.seconds:.1f} s")
+    return 0
+
+
+def _add_merge(sub) -> None:
+    p = sub.add_parser("merge", help="join the shard outputs of one refine into one output")
+    p.add_argument("outputs", nargs="+", help="the shards' output directories (or URIs)")
+    p.add_argument("--into", required=True, help="the merged output directory (or URI)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_merge)
 
 
 def cmd_convert(args) -> int:
@@ -672,6 +750,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_demo(sub)
     _add_refine(sub)
+    _add_merge(sub)
     _add_convert(sub)
     _add_sweep(sub)
     _add_study(sub)

@@ -12,13 +12,18 @@ The good rows of a chunk are refined in one ``refine`` call padded to C rows (C 
 multiple of the device count), so every chunk runs the same compiled program and a resumed run
 computes each part exactly as an uninterrupted one. With several devices the padded batch is
 sharded along its leading axis over a one-axis ``jax.sharding.Mesh``.
+
+    shard i of n (of the P parts, not of a device batch): parts floor(i P / n) ..
+             floor((i + 1) P / n) - 1 (``shard_span``); the n shards, run anywhere in any order
+             into one directory (or joined by ``merge``), write the bytes of the unsharded run
 """
 
+import json
 import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -58,11 +63,12 @@ class RefineOptions(NamedTuple):
 
 
 class RunSummary(NamedTuple):
-    """What a ``run`` did (counts over the whole output, resumed parts included).
+    """What a ``run`` did (counts over its parts, resumed parts included: the whole output, or
+    one shard's share of it).
 
     Attributes:
-        rows: output rows (always the input's row count).
-        parts: output parts.
+        rows: output rows (the input's row count; a shard's: the rows of its parts).
+        parts: output parts (a shard's: its own).
         parts_resumed: parts found complete and not recomputed.
         bad_rows: rows flagged and passed through.
         bad_reasons: count per reason.
@@ -70,6 +76,8 @@ class RunSummary(NamedTuple):
         harmful_rows: rows reverted by the guard (status "harmful"; 0 without a guard).
         seconds: wall time of this invocation.
         refined_per_second: rows refined by this invocation per second.
+        complete: every part of the output is there (a shard's run: the other shards' too),
+            so ``_summary.json`` was written.
     """
 
     rows: int
@@ -81,6 +89,7 @@ class RunSummary(NamedTuple):
     harmful_rows: int
     seconds: float
     refined_per_second: float
+    complete: bool = True
 
 
 def _mesh(devices) -> Mesh | None:
@@ -279,6 +288,82 @@ def open_parts(source: str | Path, options: RefineOptions) -> tuple[io.PlanSourc
     return src, parts, n
 
 
+class ShardSpan(NamedTuple):
+    """The share of one shard: whole parts, contiguous, and the input rows they cover.
+
+    Attributes:
+        parts: the part indices, ``range(i P // n, (i + 1) P // n)``.
+        start: its first input row (``parts.start * C``).
+        stop: one past its last input row.
+    """
+
+    parts: range
+    start: int
+    stop: int
+
+
+def check_shard(shard) -> tuple[int, int] | None:
+    """`shard` as (i, n) with 0 <= i < n, or None for an unsharded run ((0, 1) is unsharded).
+
+    Raises:
+        ValueError: not a pair of integers with 0 <= i < n.
+    """
+    if shard is None:
+        return None
+    ok = isinstance(shard, tuple | list) and len(shard) == 2
+    ok = ok and all(isinstance(v, int) and not isinstance(v, bool) for v in shard)
+    if not ok or not 0 <= shard[0] < shard[1]:
+        raise ValueError(f"shard must be (i, n) with integers 0 <= i < n, got {shard!r}")
+    return None if shard[1] == 1 else (shard[0], shard[1])
+
+
+def shard_span(rows: int, chunk_size: int, shard: tuple[int, int] | None = None) -> ShardSpan:
+    """The parts and input rows shard ``(i, n)`` refines, from the row count alone.
+
+    The P = ceil(rows / C) parts (at least one) are cut into n contiguous runs of whole parts,
+    ``floor(i P / n) .. floor((i + 1) P / n) - 1`` for shard i, whose sizes differ by at most
+    one part (a shard may get none when n > P). Every shard computes its share from the input's
+    Parquet footers, so shards need no coordination.
+    """
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    parts = max(1, -(-rows // chunk_size))
+    i, n = (0, 1) if check_shard(shard) is None else shard
+    share = range(i * parts // n, (i + 1) * parts // n)
+    start = min(share.start * chunk_size, rows)
+    return ShardSpan(share, start, min(share.stop * chunk_size, rows))
+
+
+def _layout(shard: tuple[int, int] | None) -> dict:
+    """What the manifest records of the shard layout: the shard count, for a sharded run."""
+    return {} if shard is None else {"shards": shard[1]}
+
+
+def _whole(manifest: dict) -> dict:
+    """The manifest of the same run unsharded (what a complete output holds)."""
+    return {k: v for k, v in manifest.items() if k != "shards"}
+
+
+def _describe(manifest: dict) -> str:
+    n = manifest.get("shards")
+    return "unsharded" if n is None else f"{n} shards (--shard I/{n})"
+
+
+def _expected_manifest(out_dir, manifest: dict, parts: int) -> dict:
+    """The manifest `out_dir` must hold for this run: its own, or whatever layout made it once
+    every part is there. A directory being written in another shard layout is refused."""
+    old = io.read_manifest(out_dir)
+    if old is None or old == manifest or _whole(old) != _whole(manifest):
+        return manifest  # new, the same run, or another run (io.open_output names the keys)
+    if io.part_indices(out_dir) >= set(range(parts)):
+        return old  # complete: nothing is left to do, in any layout
+    raise ValueError(
+        f"{out_dir}: is being refined as {_describe(old)}, this run is {_describe(manifest)} "
+        "(differs in ['shards']): runs of two layouts would share parts and clean up after "
+        "each other; finish it in its own layout, or use another output directory"
+    )
+
+
 def run(
     source: str | Path,
     out_dir: str | Path,
@@ -288,13 +373,16 @@ def run(
     on_part: Callable[[int, int, bool], None] | None = None,
     workers: int = 1,
     worker_threads: int | None = 1,
+    shard: tuple[int, int] | None = None,
 ) -> RunSummary:
     """Refine a dataset file or directory into a directory of output parts, resuming if asked.
 
     Parts already in `out_dir` (from a killed run with the same input and options, checked
     against its manifest) are kept; the others are computed, each written to a temporary file
     and renamed into place. The result is identical to an uninterrupted run, and to a run with
-    any number of workers.
+    any number of workers or shards. The run holds a lock on `out_dir` (on its shard of it,
+    for a shard) for its lifetime: a second run on the same directory or shard raises
+    ``io.OutputLocked`` at once, naming the holder, and touches nothing (``io.lock_output``).
 
     Workers (``workers > 1``): the parts are shared out among that many worker processes
     (``multiprocessing`` "spawn": none inherits this process's jax state), each refining whole
@@ -305,58 +393,90 @@ def run(
     parts finish, in the order they finish. A script that calls this with workers > 1 needs
     multiprocessing's ``if __name__ == "__main__":`` guard (spawn imports the main module).
 
+    Shards (``shard=(i, n)``): this run refines only shard i's parts (``shard_span``); the n
+    shards, run in any order on any machines into one `out_dir` (or into n directories joined
+    by ``merge``), give the unsharded output byte for byte. The manifest records n; the run
+    that finds every part present writes ``_summary.json`` and the unsharded manifest.
+
     Args:
-        source: input dataset (.npz, .parquet, or a directory of .parquet files).
-        out_dir: output directory (``part-%05d.parquet``, ``_manifest.json``, ``_summary.json``).
+        source: input dataset (.npz, .parquet, or a directory of .parquet files): a local
+            path or a filesystem URI (``io.location``: ``file://``, ``s3://``, ...).
+        out_dir: output directory (``part-%05d.parquet``, ``_manifest.json``,
+            ``_summary.json``), a local path or a URI.
         options: refine options; ``chunk_size`` sets the parts.
         devices: devices to shard each chunk over (None: no sharding); only with one worker.
         on_part: called as ``on_part(index, rows, resumed)`` after each part (progress).
         workers: processes refining parts side by side (1: this process, in order).
         worker_threads: each worker's CPU pool size (None: XLA's own choice).
+        shard: (i, n): refine shard i of n (None or (0, 1): every part).
 
     Returns:
-        RunSummary over the whole output.
+        RunSummary over this run's parts (every part, unsharded).
 
     Raises:
         ValueError: a schema error in the input (naming the column), an output directory
-            holding a different run, or workers < 1, or devices given with workers > 1.
+            holding a different run or another shard layout, a bad `shard`, workers < 1,
+            devices given with workers > 1, or workers > 1 on an in-process store.
+        io.OutputLocked: another run holds the lock on `out_dir` (or on this shard of it).
     """
+    _check_run(source, out_dir, workers, devices, worker_threads)
+    shard = check_shard(shard)
+    t0 = time.perf_counter()
+    src, parts, n = open_parts(source, options)
+    span = shard_span(src.num_rows, options.chunk_size, shard)
+    manifest = json.loads(json.dumps(_manifest(src, options, n) | _layout(shard)))
+    with io.lock_output(out_dir, shard):
+        expected = _expected_manifest(out_dir, manifest, parts)
+        done = io.open_output(out_dir, expected, parts=span.parts)
+        stray = sorted(i for i in done if i >= parts)
+        if stray:
+            raise ValueError(f"{out_dir}: parts {stray} lie beyond the input's {parts} parts")
+        todo = [i for i in span.parts if i not in done]
+        for i in span.parts:
+            if i in done and on_part is not None:
+                start, stop = _part_bounds(i, options.chunk_size, src.num_rows)
+                on_part(i, stop - start, True)
+        job = _Job(source, out_dir, options, n)
+        refined_rows = _refine_todo(job, src, todo, devices, workers, worker_threads, on_part)
+        counts, complete = _finish(out_dir, parts, span.parts, manifest)
+    summary = _run_summary(counts, len(span.parts) - len(todo), t0, refined_rows, complete)
+    if summary.rows != span.stop - span.start:  # pragma: no cover - guarded by construction
+        raise RuntimeError(f"{out_dir}: {summary.rows} output rows for {span.stop - span.start}")
+    return summary
+
+
+def _check_run(source, out_dir, workers, devices, worker_threads) -> None:
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     if workers > 1 and devices is not None and len(devices) > 1:
         raise ValueError("devices (sharding) needs workers=1; each worker uses one device")
     runtime.check_threads(worker_threads)
-    t0 = time.perf_counter()
-    src, parts, n = open_parts(source, options)
-    c = options.chunk_size
-    done = io.open_output(out_dir, _manifest(src, options, n))
-    stray = sorted(i for i in done if i >= parts)
-    if stray:
-        raise ValueError(f"{out_dir}: parts {stray} lie beyond the input's {parts} parts")
-    todo = []
-    for i in range(parts):
-        if i in done:
-            if on_part is not None:
-                start, stop = _part_bounds(i, c, src.num_rows)
-                on_part(i, stop - start, True)
-        else:
-            todo.append(i)
+    if workers > 1:
+        for where in (source, out_dir):
+            if io.location(where).in_process:
+                raise ValueError(f"{where}: lives in this process only; workers > 1 need a path")
+
+
+class _Job(NamedTuple):
+    """What every part of a run shares (handed to the worker processes)."""
+
+    source: Any  # the input as given (a path or a URI)
+    out_dir: Any  # the output directory as given
+    options: RefineOptions
+    n: int  # the plan length N
+
+
+def _refine_todo(job, src, todo, devices, workers, threads, on_part) -> int:
+    """Refine the parts `todo` (here, or on `workers` processes); return the refined rows."""
     if workers > 1 and len(todo) > 1:
-        refined_rows = _run_workers(
-            source, out_dir, options, n, todo, workers, worker_threads, on_part
-        )
-    else:
-        refined_rows = 0
-        for i in todo:
-            rows, refined = _refine_part(src, out_dir, options, n, i, devices)
-            refined_rows += refined
-            if on_part is not None:
-                on_part(i, rows, False)
-    summary = _summarize(out_dir, parts, len(done), time.perf_counter() - t0, refined_rows)
-    if summary.rows != src.num_rows:  # pragma: no cover - guarded by construction
-        raise RuntimeError(f"{out_dir}: {summary.rows} output rows for {src.num_rows} input rows")
-    io.write_summary(out_dir, summary._asdict())
-    return summary
+        return _run_workers(job, todo, workers, threads, on_part)
+    refined_rows = 0
+    for i in todo:
+        rows, refined = _refine_part(src, job.out_dir, job.options, job.n, i, devices)
+        refined_rows += refined
+        if on_part is not None:
+            on_part(i, rows, False)
+    return refined_rows
 
 
 def _part_bounds(i: int, c: int, rows: int) -> tuple[int, int]:
@@ -384,21 +504,25 @@ _WORKER_CONFIG = (
 _worker_sources: dict = {}  # in a worker: the opened input, by path
 
 
-def _worker_init(config: dict, threads: int | None) -> None:
-    """A worker's start: its CPU pool size (before its backend starts) and the jax settings."""
+def _worker_init(config: dict, threads: int | None, own_cache: bool) -> None:
+    """A worker's start: its CPU pool size (before its backend starts) and the jax settings;
+    with `own_cache`, eco_jax's cache as the starting process has it (``runtime.
+    use_compilation_cache``: its ahead-of-time executables too, which jax's cache lacks)."""
     runtime.set_cpu_threads(threads)
     for key, value in config.items():
         jax.config.update(key, value)
+    if own_cache:
+        runtime.use_compilation_cache(config["jax_compilation_cache_dir"])
 
 
-def _worker_part(source, out_dir, options, n, i) -> tuple[int, int]:
-    src = _worker_sources.get(str(source))
+def _worker_part(job: _Job, i: int) -> tuple[int, int]:
+    src = _worker_sources.get(str(job.source))
     if src is None:
-        src = _worker_sources[str(source)] = io.PlanSource(source)
-    return _refine_part(src, out_dir, options, n, i)
+        src = _worker_sources[str(job.source)] = io.PlanSource(job.source)
+    return _refine_part(src, job.out_dir, job.options, job.n, i)
 
 
-def _run_workers(source, out_dir, options, n, todo, workers, threads, on_part) -> int:
+def _run_workers(job: _Job, todo, workers, threads, on_part) -> int:
     """Parts `todo` on `workers` spawned processes; return the refined rows. The first error
     of a worker cancels the parts not yet started and is raised here."""
     import multiprocessing
@@ -408,11 +532,11 @@ def _run_workers(source, out_dir, options, n, todo, workers, threads, on_part) -
     config = {k: getattr(jax.config, k) for k in _WORKER_CONFIG}
     pool = ProcessPoolExecutor(
         max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-        initializer=_worker_init, initargs=(config, threads),
+        initializer=_worker_init, initargs=(config, threads, runtime.aot_cache_dir() is not None),
     )  # fmt: skip
     refined_rows = 0
     try:
-        futures = {pool.submit(_worker_part, source, out_dir, options, n, i): i for i in todo}
+        futures = {pool.submit(_worker_part, job, i): i for i in todo}
         pending = set(futures)
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -432,21 +556,160 @@ def _run_workers(source, out_dir, options, n, todo, workers, threads, on_part) -
     return refined_rows
 
 
-def _summarize(out_dir, parts, resumed, seconds, refined_rows) -> RunSummary:
+class _Counts(NamedTuple):
+    """Row, status and bad-reason counts over some parts of an output."""
+
+    parts: int
+    rows: int
+    status: Counter
+    reasons: Counter
+
+
+def _count(out_dir, indices) -> _Counts:
     status, reasons, rows = Counter(), Counter(), 0
-    for i in range(parts):
+    for i in indices:
         cols = io.read_part_columns(out_dir, i, ("status", "bad_reason"))
         rows += len(cols["status"])
         status.update(str(s) for s in cols["status"])
         reasons.update(str(r) for r in cols["bad_reason"] if r)
+    return _Counts(len(indices), rows, status, reasons)
+
+
+def _record(c: _Counts) -> dict:
+    """``_summary.json``: what the output holds, the same however it was made (no timings)."""
+    return {
+        "rows": c.rows,
+        "parts": c.parts,
+        "bad_rows": c.status.get(BAD_ROW, 0),
+        "bad_reasons": dict(sorted(c.reasons.items())),
+        "status": dict(sorted(c.status.items())),
+        "harmful_rows": c.status.get(STATUS_NAMES[HARMFUL], 0),
+    }
+
+
+def _finish(out_dir, parts: int, mine: range, manifest: dict) -> tuple[_Counts, bool]:
+    """This run's counts, and whether the output is complete. A complete output gets its
+    ``_summary.json`` and the unsharded manifest (with every part there no shard is still at
+    work on it, and a second finisher writes the same bytes)."""
+    if not io.part_indices(out_dir) >= set(range(parts)):
+        return _count(out_dir, mine), False
+    whole = _count(out_dir, range(parts))
+    io.write_summary(out_dir, _record(whole))
+    if io.read_manifest(out_dir) != _whole(manifest):
+        io.write_manifest(out_dir, _whole(manifest))
+    return (whole if len(mine) == parts else _count(out_dir, mine)), True
+
+
+def _run_summary(c: _Counts, resumed: int, t0: float, refined_rows: int, complete) -> RunSummary:
+    seconds = time.perf_counter() - t0
+    rec = _record(c)
     return RunSummary(
-        rows=rows,
-        parts=parts,
+        rows=c.rows,
+        parts=c.parts,
         parts_resumed=resumed,
-        bad_rows=status.get(BAD_ROW, 0),
-        bad_reasons=dict(sorted(reasons.items())),
-        status=dict(sorted(status.items())),
-        harmful_rows=status.get(STATUS_NAMES[HARMFUL], 0),
+        bad_rows=rec["bad_rows"],
+        bad_reasons=rec["bad_reasons"],
+        status=rec["status"],
+        harmful_rows=rec["harmful_rows"],
         seconds=seconds,
         refined_per_second=refined_rows / max(seconds, 1e-9),
+        complete=complete,
     )
+
+
+def merge(sources, out_dir, *, on_part: Callable[[int, int, bool], None] | None = None):
+    """Join the outputs of the shards of one run into one output directory.
+
+    Every source must be a refine output directory of the same input, options and shard
+    layout (the same ``_manifest.json``); together they must hold every part. Each part
+    missing from `out_dir` is copied from the first source that has it (the same bytes,
+    written atomically), then ``_summary.json`` and the unsharded manifest are written: the
+    result is byte for byte the output of one unsharded run. `out_dir` may be new, a killed
+    merge's (it resumes), or one of the sources. It is locked as ``run`` locks it.
+
+    Args:
+        sources: the shard output directories (local paths or URIs), in any order.
+        out_dir: the merged output directory.
+        on_part: called as ``on_part(index, rows, already_there)`` for every part.
+
+    Returns:
+        RunSummary over the merged output (``parts_resumed``: parts already in `out_dir`).
+
+    Raises:
+        ValueError: no sources, a source that is not a refine output, sources of different
+            runs or layouts (naming the keys that differ), or parts none of them holds.
+        io.OutputLocked: another run holds the lock on `out_dir`.
+    """
+    t0 = time.perf_counter()
+    sources = list(sources)
+    first = _source_manifests(sources)
+    whole = _whole(first)
+    c, rows = whole["chunk_size"], whole["input_rows"]
+    parts = max(1, -(-rows // c))
+    have: dict[int, Any] = {}
+    for s in sources:
+        for i in sorted(io.part_indices(s)):
+            have.setdefault(i, s)
+    there = io.part_indices(out_dir) if io.read_manifest(out_dir) in (first, whole) else set()
+    missing = sorted(set(range(parts)) - set(have) - there)
+    if missing:
+        raise ValueError(
+            f"parts {_spans(missing)} of {parts} are in none of {[str(s) for s in sources]}"
+            + _owners(missing, first, parts)
+        )
+    with io.lock_output(out_dir):
+        expected = first if io.read_manifest(out_dir) == first else whole
+        copy = set(range(parts)) - io.part_indices(out_dir)
+        done = io.open_output(out_dir, expected, parts=copy)
+        for i in range(parts):
+            if i not in done:
+                io.copy_part(have[i], out_dir, i)
+            if on_part is not None:
+                start, stop = _part_bounds(i, c, rows)
+                on_part(i, stop - start, i in done)
+        counts, _ = _finish(out_dir, parts, range(parts), first)
+    return _run_summary(counts, len(done), t0, 0, True)
+
+
+def _source_manifests(sources) -> dict:
+    """The one manifest every source holds (ValueError naming a source that differs)."""
+    if not sources:
+        raise ValueError("merge needs at least one refine output directory")
+    manifests = []
+    for s in sources:
+        m = io.read_manifest(s)
+        if m is None:
+            raise ValueError(f"{s}: not a refine output directory (no {io.MANIFEST})")
+        manifests.append(m)
+    for s, m in zip(sources[1:], manifests[1:]):
+        if m != manifests[0]:
+            diff = sorted(k for k in set(m) | set(manifests[0]) if m.get(k) != manifests[0].get(k))
+            values = "; ".join(
+                f"{k}: {manifests[0].get(k)!r} there, {m.get(k)!r} here" for k in diff
+            )
+            raise ValueError(
+                f"{s}: holds a different run or shard layout than {sources[0]} (differs in "
+                f"{diff}; {values[:400]})"
+            )
+    return manifests[0]
+
+
+def _spans(indices: list[int]) -> str:
+    """[0, 1, 2, 5] -> '0-2, 5'."""
+    out, start = [], None
+    for a, b in zip(indices, indices[1:] + [None]):
+        start = a if start is None else start
+        if b != a + 1:
+            out.append(str(a) if start == a else f"{start}-{a}")
+            start = None
+    return ", ".join(out)
+
+
+def _owners(missing: list[int], manifest: dict, parts: int) -> str:
+    """Which shards the missing parts belong to (run those, then merge again)."""
+    n = manifest.get("shards")
+    if n is None:
+        return ""
+    lost = set(missing)
+    owners = [f"{i}/{n}" for i in range(n) if lost & set(shard_span(parts, 1, (i, n)).parts)]
+    return f": the shares of shard {', '.join(owners)}; run those, then merge again"

@@ -40,6 +40,7 @@ COMMANDS = {
     "demo": ["demo"],
     "convert": ["convert", "{tmp}/plans.npz"],
     "refine": ["refine", "{tmp}/plans.npz", "{tmp}/refined"],
+    "merge": ["merge", "{tmp}/refined", "--into", "{tmp}/merged"],
     "sweep": ["sweep"],
     "study samples": ["study", "samples"],
     "study boundary": ["study", "boundary"],
@@ -80,6 +81,10 @@ def test_command_at_its_defaults(name, workdir):
     argv = [a.format(tmp=workdir) for a in COMMANDS[name]]
     if name == "refine" and not (workdir / "plans.npz").exists():  # its input, as convert makes
         _run(["convert", str(workdir / "plans.npz")], workdir)
+    if name == "merge" and not (workdir / "refined").exists():  # its input, as refine makes
+        if not (workdir / "plans.npz").exists():
+            _run(["convert", str(workdir / "plans.npz")], workdir)
+        _run(["refine", str(workdir / "plans.npz"), str(workdir / "refined")], workdir)
     t = time.perf_counter()
     proc = _run(argv, workdir)
     took = time.perf_counter() - t

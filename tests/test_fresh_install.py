@@ -47,6 +47,12 @@ RECIPES = {
         "eco-jax refine plans.npz out",
     ],
     "refine": None,  # with convert, and in the dataset section
+    "merge": [  # two shards of one input, joined
+        "eco-jax convert shards.npz {log} --samples 2",
+        "eco-jax refine shards.npz s0 --shard 0/2",
+        "eco-jax refine shards.npz s1 --shard 1/2",
+        "eco-jax merge s0 s1 --into merged",
+    ],
     "sweep": ["eco-jax sweep --max-windows 2 --samples 1 --ws 3 --wc 8 --wd 0.05"],
     "study samples": ["eco-jax study samples --max-windows 2 --samples 2"],
     "study boundary": ["eco-jax study boundary --max-windows 2 --samples 1"],

@@ -1,4 +1,9 @@
-"""Plan dataset format (data/io.py, data/dataset.py): round trips, validation messages, sources."""
+"""Plan dataset format (data/io.py, data/dataset.py): round trips, validation messages, sources;
+filesystem URIs (file://, fsspec's memory://) and the output lock's lease."""
+
+import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -277,3 +282,104 @@ def test_npz_datasets_need_no_pyarrow(ds, tmp_path, monkeypatch):
     monkeypatch.setattr(io, "_pa", no_pyarrow)
     io.write(tmp_path / "x.npz", ds)
     _equal(io.read(tmp_path / "x.npz"), ds)
+
+
+# --------------------------------------------------------------------------------------------
+# filesystem URIs (fsspec) and the output lock
+
+
+@pytest.fixture
+def memory():
+    """fsspec's in-memory store (a store with no rename and no OS locks, like a remote one):
+    (the filesystem, a root URI of this test's own), emptied afterwards."""
+    fsspec = pytest.importorskip("fsspec")
+    fs = fsspec.filesystem("memory")
+    root = f"/eco-jax-io-{os.getpid()}"
+    yield fs, f"memory://{root}"
+    if fs.exists(root):
+        fs.rm(root, recursive=True)
+
+
+@pytest.mark.parametrize("kind", ["npz", "parquet", "dir"])
+def test_round_trip_through_uris(ds, tmp_path, memory, kind):
+    """A memory:// and a file:// URI hold the bytes a local path holds, and read back the same;
+    PlanSource reads the same row ranges and gives the same fingerprint (resume checks it)."""
+    fs, root = memory
+    name = {"npz": "d.npz", "parquet": "d.parquet", "dir": "d"}[kind]
+    local = io.write(tmp_path / name, ds, rows_per_file=37, row_group_size=11)
+    uris = io.write(f"{root}/{name}", ds, rows_per_file=37, row_group_size=11)
+    (tmp_path / "u").mkdir()
+    files = io.write(f"file://{tmp_path}/u/{name}", ds, rows_per_file=37, row_group_size=11)
+    assert uris == [f"{root}/{p.relative_to(tmp_path)}" for p in local]
+    for p, u, f in zip(local, uris, files):
+        if kind != "npz":  # npz files carry their write time
+            assert fs.cat_file(u.removeprefix("memory://")) == p.read_bytes()
+            assert f.startswith("file://") and Path(f[7:]).read_bytes() == p.read_bytes()
+    for where in (f"{root}/{name}", f"file://{tmp_path}/u/{name}"):
+        _equal(io.read(where), ds)
+        src, here = io.PlanSource(where), io.PlanSource(tmp_path / name)
+        assert src.fingerprint() == here.fingerprint() and src.num_rows == here.num_rows
+        assert src.read_rows(30, 80).equals(here.read_rows(30, 80))
+    assert not [p for p in fs.find(root) if "/." in p]  # no temporary object left
+
+
+def test_uri_errors_name_the_uri_and_the_extra(memory):
+    fs, root = memory
+    with pytest.raises(ValueError, match=r"^nosuch://x/y: Protocol not known"):
+        io.read("nosuch://x/y")
+    with pytest.raises(ValueError, match=rf"^{root}/none.parquet: no such file"):
+        io.PlanSource(f"{root}/none.parquet")
+    try:
+        import s3fs  # noqa: F401
+    except ImportError:
+        with pytest.raises(ValueError, match=r"needs 'eco-jax\[s3\]'"):
+            io.PlanSource("s3://bucket/plans")
+    assert io.location(tmp := "plans/x.parquet").fs is None and str(io.location(tmp)) == tmp
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    return int(proc.stdout)
+
+
+def test_lease_on_a_store_without_os_locks(memory):
+    """memory:// gets a lease object: a live holder (this process) is refused by name and its
+    lease kept; a dead process's lease on this host is taken over; another host's is refused
+    with the way out; the lease is deleted when its run ends."""
+    import socket
+
+    fs, root = memory
+    lock = f"{root.removeprefix('memory://')}/out/.lock"
+    with io.lock_output(f"{root}/out"):
+        held = json.loads(fs.cat_file(lock))
+        assert (held["host"], held["pid"]) == (socket.gethostname(), os.getpid())
+        with pytest.raises(io.OutputLocked, match=rf"out is locked by pid {os.getpid()} on host"):
+            with io.lock_output(f"{root}/out"):
+                pass
+        assert json.loads(fs.cat_file(lock)) == held  # the refused run left it alone
+        with io.lock_output(f"{root}/out", (0, 2)):  # a shard's lock is its own
+            assert fs.exists(f"{root.removeprefix('memory://')}/out/.lock-shard-0-of-2")
+    assert not fs.exists(lock)
+    stale = {"host": socket.gethostname(), "pid": _dead_pid(), "token": "old"}
+    fs.pipe_file(lock, json.dumps(stale).encode())
+    with io.lock_output(f"{root}/out"):
+        assert json.loads(fs.cat_file(lock))["pid"] == os.getpid()  # taken over
+    fs.pipe_file(lock, json.dumps(stale | {"host": "elsewhere"}).encode())
+    with pytest.raises(io.OutputLocked, match="on host elsewhere.*delete the lock"):
+        with io.lock_output(f"{root}/out"):
+            pass
+
+
+def test_open_output_cleans_only_its_own_parts_temporaries(tmp_path):
+    m = {"chunk_size": 4, "input_fingerprint": "abc", "shards": 2}
+    io.open_output(tmp_path / "o", m)
+    for i in (0, 3):
+        (tmp_path / "o" / f".part-{i:05d}.parquet.tmp-host-99").write_bytes(b"half")
+    io.open_output(tmp_path / "o", m, parts=range(0, 2))
+    assert [p.name for p in (tmp_path / "o").glob(".part-*")] == [".part-00003.parquet.tmp-host-99"]
+    with pytest.raises(ValueError, match=r"\(differs in \['shards'\]\); shards: 2 there, 3 here"):
+        io.open_output(tmp_path / "o", {**m, "shards": 3})

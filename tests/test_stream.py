@@ -6,6 +6,7 @@ the suite compiles the solver once; subprocess tests share a persistent compilat
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -211,13 +212,16 @@ def test_cli_resume_after_sigkill_is_identical(tmp_path):
     done_at_kill = len(list((tmp_path / "cut").glob("part-*.parquet")))
     assert 2 <= done_at_kill < 30, "the run finished before it could be killed"
     res = subprocess.run(
-        _cli(tmp_path / "in", tmp_path / "cut", *cmd), env=env, timeout=300, capture_output=True
-    )
+        _cli(tmp_path / "in", tmp_path / "cut", *cmd), env=env, timeout=300, capture_output=True,
+        text=True,
+    )  # fmt: skip
     assert res.returncode == 0, res.stderr
+    resumed = int(re.search(r"resumed parts +(\d+)", res.stdout)[1])
     summary = json.loads((tmp_path / "cut" / io.SUMMARY).read_text())
-    assert summary["parts_resumed"] >= done_at_kill and summary["rows"] == ds.num_rows
+    assert resumed >= done_at_kill and summary["rows"] == ds.num_rows
     assert not list((tmp_path / "cut").glob(".part-*"))
-    for p in parts:  # byte for byte the same files
+    # byte for byte the same files, the manifest and the summary (no timings) included
+    for p in parts + [tmp_path / "full" / io.MANIFEST, tmp_path / "full" / io.SUMMARY]:
         assert (tmp_path / "cut" / p.name).read_bytes() == p.read_bytes(), p.name
     # a different option on the same output directory is refused, nothing is touched
     bad = subprocess.run(

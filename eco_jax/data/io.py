@@ -13,15 +13,32 @@ Plan datasets (``docs/dataset_format.md``; rows as in ``data.dataset.PlanDataset
                double, D>, N>; a variable-size ``plan`` list is read as a ragged column
     refine output: a directory of ``part-%05d.parquet`` files, one per input chunk of C rows,
                each written to a temporary name and renamed atomically, plus ``_manifest.json``
+               and ``_summary.json``; hidden ``.lock*`` files hold the runs' locks
 Row r of chunk c is input row c C + r; nothing is reordered or dropped.
+
+Where files live (``Location``): a local path (os and pathlib: a temporary file is fsynced and
+renamed into place), or a URI through fsspec (``file://``, ``memory://``, ``s3://`` with s3fs,
+``gs://`` with gcsfs): a temporary object is written beside the final name, then moved onto it
+(``fs.mv``: a rename on a local disk; a server-side copy and a delete on an object store, whose
+objects appear whole or not at all).
 """
 
+import contextlib
+import datetime
 import hashlib
 import json
 import os
+import re
+import shutil
+import socket
+import sys
+import tempfile
+import uuid
+from collections.abc import Callable, Iterator
 from importlib import resources
+from io import BytesIO
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -105,6 +122,196 @@ def load_logs(directory: str | Path, pattern: str = "*.npz") -> list[Log]:
     if not paths:
         raise ValueError(f"no log files matching {pattern!r} in {directory}")
     return [load_log(p) for p in paths]
+
+
+# --------------------------------------------------------------------------------------------
+# where files live: a local path, or a filesystem URI through fsspec
+
+_URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
+_EXTRA = {"s3": "s3", "s3a": "s3", "gs": "gcs", "gcs": "gcs"}  # the pip extra of a protocol
+_HOST = socket.gethostname()
+
+
+def _protocols(fs) -> tuple[str, ...]:
+    p = fs.protocol
+    return (p,) if isinstance(p, str) else tuple(p)
+
+
+class Location(NamedTuple):
+    """A file or directory: a local path, or a path in an fsspec filesystem named by a URI.
+
+    Attributes:
+        fs: the fsspec filesystem, or None for a local path (os and pathlib).
+        path: the local path, or the path inside `fs` (its protocol stripped).
+        shown: how messages name it: the path or URI as given, children joined to it.
+    """
+
+    fs: Any
+    path: str
+    shown: str
+
+    def __str__(self) -> str:
+        return self.shown
+
+    @property
+    def name(self) -> str:
+        """The last component of the path."""
+        if self.fs is None:
+            return os.path.basename(self.path)
+        return self.path.rstrip("/").rsplit("/", 1)[-1]
+
+    @property
+    def suffix(self) -> str:
+        """The file name's extension (``.npz``, ``.parquet``, or '')."""
+        return Path(self.name).suffix
+
+    @property
+    def local_path(self) -> str | None:
+        """The path on this machine's disk (a local path or a ``file://`` URI), else None."""
+        return self.path if self.fs is None or "file" in _protocols(self.fs) else None
+
+    @property
+    def in_process(self) -> bool:
+        """True for a store only this process sees (fsspec's ``memory://``)."""
+        return self.fs is not None and "memory" in _protocols(self.fs)
+
+    def child(self, name: str) -> "Location":
+        """The entry `name` of this directory."""
+        if self.fs is None:
+            return Location(None, os.path.join(self.path, name), os.path.join(self.shown, name))
+        path, shown = self.path.rstrip("/"), self.shown.rstrip("/")
+        return Location(self.fs, f"{path}/{name}", f"{shown}/{name}")
+
+    def sibling(self, name: str) -> "Location":
+        """The entry `name` of the directory holding this one."""
+        if self.fs is None:
+            up = os.path.dirname
+            return Location(
+                None, os.path.join(up(self.path), name), os.path.join(up(self.shown), name)
+            )
+        path, shown = self.path.rstrip("/"), self.shown.rstrip("/")
+        return Location(
+            self.fs, f"{path.rsplit('/', 1)[0]}/{name}", f"{shown.rsplit('/', 1)[0]}/{name}"
+        )
+
+    def exists(self) -> bool:
+        """Whether a file or directory is there (an object store's listing cache is dropped)."""
+        if self.fs is None:
+            return os.path.exists(self.path)
+        self.fs.invalidate_cache(self.path)
+        return self.fs.exists(self.path)
+
+    def is_dir(self) -> bool:
+        """Whether this is a directory (an object store: a prefix with objects under it)."""
+        return os.path.isdir(self.path) if self.fs is None else self.fs.isdir(self.path)
+
+    def names(self) -> list[str]:
+        """The names of a directory's entries, sorted (none if it does not exist)."""
+        if self.fs is None:
+            return sorted(os.listdir(self.path)) if os.path.isdir(self.path) else []
+        self.fs.invalidate_cache(self.path)  # other processes write here: no stale listing
+        if not self.fs.isdir(self.path):
+            return []
+        return sorted(p.rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(self.path, detail=False))
+
+    def size(self) -> int:
+        """The file's size in bytes."""
+        return os.path.getsize(self.path) if self.fs is None else int(self.fs.size(self.path))
+
+    def open(self, mode: str = "rb"):
+        """The file opened in a binary `mode` ("rb", "wb" or "xb": create, fail if present)."""
+        return open(self.path, mode) if self.fs is None else self.fs.open(self.path, mode)
+
+    def mkdir(self) -> None:
+        """Create the directory and its parents (an object store needs none: a no-op there)."""
+        if self.fs is None:
+            os.makedirs(self.path, exist_ok=True)
+        else:
+            self.fs.makedirs(self.path, exist_ok=True)
+
+    def remove(self) -> None:
+        """Delete the file; one already gone is no error."""
+        try:
+            os.unlink(self.path) if self.fs is None else self.fs.rm_file(self.path)
+        except FileNotFoundError:
+            pass
+
+
+def location(where: "str | os.PathLike | Location") -> Location:
+    """Resolve a local path or a filesystem URI (``scheme://...``) to a ``Location``.
+
+    A ``pathlib.Path`` is always local; a string with a scheme goes through fsspec
+    (``fsspec.core.url_to_fs``), so any fsspec store with its package installed works.
+
+    Raises:
+        ValueError: an unknown scheme, or a store whose package is missing (naming the extra).
+    """
+    if isinstance(where, Location):
+        return where
+    text = os.fspath(where)
+    if isinstance(where, os.PathLike) or not _URI.match(text):
+        return Location(None, str(Path(text)), str(Path(text)))
+    scheme = text.split("://", 1)[0].lower()
+    extra = f"'eco-jax[{_EXTRA[scheme]}]'" if scheme in _EXTRA else "its fsspec package"
+    try:
+        import fsspec
+
+        fs, path = fsspec.core.url_to_fs(text)
+    except ImportError as e:
+        raise ValueError(f"{text}: this store needs {extra}: pip install {extra} ({e})") from None
+    except ValueError as e:
+        raise ValueError(f"{text}: {e}") from None
+    return Location(fs, path, text if text.rstrip("/").endswith(":") else text.rstrip("/"))
+
+
+def _user_path(loc: Location) -> "Path | str":
+    """What a function hands back for `loc`: a Path for a local path, else the URI."""
+    return Path(loc.path) if loc.fs is None else loc.shown
+
+
+def _temporary(loc: Location) -> Location:
+    """The hidden name `loc` is written under before it is published."""
+    return loc.sibling(f".{loc.name}.tmp-{_HOST}-{os.getpid()}")
+
+
+def _publish(tmp: Location, final: Location) -> None:
+    """Give the written file `tmp` its final name: fsync and rename on a disk (atomic), a move
+    on a store (``fs.mv``: a copy and a delete on S3 / GCS, where an object appears whole)."""
+    if tmp.local_path is not None:
+        with open(tmp.local_path, "rb") as f:
+            os.fsync(f.fileno())
+    if final.fs is None:
+        os.replace(tmp.path, final.path)
+    else:
+        final.fs.mv(tmp.path, final.path)
+
+
+def _write_atomic(loc: Location, write: Callable) -> None:
+    """Write `loc` with ``write(binary_file)`` under a temporary name, then publish it."""
+    tmp = _temporary(loc)
+    try:
+        with tmp.open("wb") as f:
+            write(f)
+    except BaseException:
+        tmp.remove()
+        raise
+    _publish(tmp, loc)
+
+
+def _write_json(loc: Location, record: dict) -> None:
+    text = json.dumps(record, sort_keys=True, indent=1).encode()
+    _write_atomic(loc, lambda f: f.write(text))
+
+
+def _read_json(loc: Location) -> dict | None:
+    """The JSON object in `loc`, None where there is none, {} where it is not JSON (torn)."""
+    try:
+        with loc.open("rb") as f:
+            return json.loads(f.read())
+    except FileNotFoundError:
+        return None
+    except ValueError:
+        return {}
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,35 +518,47 @@ def _check_rows(ds: PlanDataset, where) -> None:
         )
 
 
-def _parquet_files(path: Path) -> list[Path]:
-    if path.is_dir():
-        files = sorted(p for p in path.glob("*.parquet") if not p.name.startswith("."))
+def _parquet_files(loc: Location) -> list[Location]:
+    if loc.is_dir():
+        files = [loc.child(n) for n in loc.names() if n.endswith(".parquet") and n[0] != "."]
         if not files:
-            raise ValueError(f"{path}: no .parquet files in the directory")
+            raise ValueError(f"{loc}: no .parquet files in the directory")
         return files
-    return [path]
+    return [loc]
 
 
-def read_table(path: str | Path):
-    """Read a plan file or directory (.npz, .parquet, directory of .parquet) as one Arrow table."""
+def _parquet_call(loc: Location, call: Callable):
+    """``call(source)`` with `source` a path pyarrow opens itself (a local file) or an open
+    fsspec file, closed when the call returns."""
+    if loc.fs is None:
+        return call(loc.path)
+    with loc.open("rb") as f:
+        return call(f)
+
+
+def read_table(path: "str | Path | Location"):
+    """Read a plan file or directory (.npz, .parquet, directory of .parquet) as one Arrow table.
+
+    `path` is a local path or a filesystem URI (``location``).
+    """
     pa, pq = _pa()
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{path}: no such file or directory")
-    if path.suffix == ".npz":
-        return dataset_to_table(_read_npz(path))
-    tables = [pq.read_table(p) for p in _parquet_files(path)]
+    loc = location(path)
+    if not loc.exists():
+        raise ValueError(f"{loc}: no such file or directory")
+    if loc.suffix == ".npz":
+        return dataset_to_table(_read_npz(loc))
+    tables = [_parquet_call(f, pq.read_table) for f in _parquet_files(loc)]
     try:
         return pa.concat_tables(tables)
     except pa.ArrowInvalid as e:
-        raise ValueError(f"{path}: files have different schemas: {e}") from e
+        raise ValueError(f"{loc}: files have different schemas: {e}") from e
 
 
-def read(path: str | Path, *, check_rows: bool = True) -> PlanDataset:
+def read(path: "str | Path | Location", *, check_rows: bool = True) -> PlanDataset:
     """Read a plan dataset (.npz, .parquet file, or a directory of .parquet files).
 
     Args:
-        path: the file or directory.
+        path: the file or directory: a local path or a filesystem URI (``location``).
         check_rows: raise on the first bad row (NaN, wrong N, bad dt); False reads bad rows
             as they are (``eco-jax refine`` flags and passes them through).
 
@@ -349,125 +568,118 @@ def read(path: str | Path, *, check_rows: bool = True) -> PlanDataset:
     Raises:
         ValueError: naming the file, the column, the row where one is at fault, and the reason.
     """
-    path = Path(path)
-    if path.suffix == ".npz":
-        ds = _read_npz(path)
+    loc = location(path)
+    if loc.suffix == ".npz":
+        ds = _read_npz(loc)
     else:
         try:
-            ds = table_to_dataset(read_table(path))
+            ds = table_to_dataset(read_table(loc))
         except ValueError as e:
-            if str(e).startswith(str(path)):
+            if str(e).startswith(str(loc)):
                 raise
-            raise ValueError(f"{path}: {e}") from None
+            raise ValueError(f"{loc}: {e}") from None
     if check_rows:
-        _check_rows(ds, path)
+        _check_rows(ds, loc)
     return ds
 
 
-def _read_npz(path: Path) -> PlanDataset:
-    with np.load(path, allow_pickle=False) as d:
+def _read_npz(loc: Location) -> PlanDataset:
+    with contextlib.ExitStack() as stack:
+        source = loc.path if loc.fs is None else stack.enter_context(loc.open("rb"))
+        d = stack.enter_context(np.load(source, allow_pickle=False))
         files = set(d.files)
         for required in ("plan", "dt"):
             if required not in files:
-                raise ValueError(f"{path}: column {required!r}: missing (have {sorted(files)})")
-        get = lambda name: np.asarray(_npz_get(d, name, f"{path}: column {name!r}"))  # noqa: E731
+                raise ValueError(f"{loc}: column {required!r}: missing (have {sorted(files)})")
+        get = lambda name: np.asarray(_npz_get(d, name, f"{loc}: column {name!r}"))  # noqa: E731
         cols = {name: get(name) for name in PLAN_COLUMNS if name in files}
         ids = {f[4:]: get(f) for f in sorted(files) if f.startswith("ids/")}
     try:
         return check_dataset(PlanDataset(**cols, ids=ids))
     except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
-
-
-def _atomic_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}")
-
-
-def _replace(tmp: Path, path: Path) -> None:
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+        raise ValueError(f"{loc}: {e}") from None
 
 
 def write(
-    path: str | Path,
+    path: "str | Path | Location",
     ds: PlanDataset,
     *,
     rows_per_file: int | None = None,
     row_group_size: int | None = None,
-) -> list[Path]:
+) -> list:
     """Write a plan dataset; the container follows the path.
 
     Args:
         path: ``x.npz`` (one npz), ``x.parquet`` (one Parquet file), or a directory (Parquet
-            files ``part-%05d.parquet`` of `rows_per_file` rows each, default all in one).
+            files ``part-%05d.parquet`` of `rows_per_file` rows each, default all in one); a
+            local path or a filesystem URI (``location``).
         ds: the dataset (shapes checked; bad rows are written as they are).
         rows_per_file: rows per Parquet file in a directory.
         row_group_size: rows per Parquet row group (default: pyarrow's).
 
     Returns:
-        The files written, in row order. Each is written to a temporary name and renamed.
+        The files written, in row order (Paths, or URIs for a URI). Each is written to a
+        temporary name and renamed.
 
     Raises:
         ValueError: naming the column whose shape or kind is wrong.
     """
-    path = Path(path)
+    loc = location(path)
     ds = check_dataset(ds)
-    if path.suffix == ".npz":  # numpy only: no pyarrow on this path
+    if loc.suffix == ".npz":  # numpy only: no pyarrow on this path
         cols = {n: getattr(ds, n) for n in PLAN_COLUMNS if getattr(ds, n) is not None}
         if ds.plan.dtype == object:
             raise ValueError("column 'plan': a ragged plan column needs Parquet, not .npz")
         cols.update({f"ids/{n}": np.asarray(a) for n, a in ds.ids.items()})
         cols["eco_format"] = np.asarray(FORMAT)
-        tmp = _atomic_path(path)
-        with open(tmp, "wb") as f:
-            np.savez(f, **cols)
-        _replace(tmp, path)
-        return [path]
+        buf = BytesIO()  # zip needs a seekable file; a store's is not
+        np.savez(buf, **cols)
+        _write_atomic(loc, lambda f: f.write(buf.getvalue()))
+        return [_user_path(loc)]
     table = dataset_to_table(ds)
-    if path.suffix == ".parquet":
-        _write_parquet(path, table, row_group_size)
-        return [path]
-    path.mkdir(parents=True, exist_ok=True)
+    if loc.suffix == ".parquet":
+        _write_parquet(loc, table, row_group_size)
+        return [_user_path(loc)]
+    loc.mkdir()
     step = rows_per_file or max(table.num_rows, 1)
     out = []
     for i, start in enumerate(range(0, max(table.num_rows, 1), step)):
-        p = path / f"part-{i:05d}.parquet"
+        p = loc.child(f"part-{i:05d}.parquet")
         _write_parquet(p, table.slice(start, step), row_group_size)
-        out.append(p)
+        out.append(_user_path(p))
     return out
 
 
-def _write_parquet(path: Path, table, row_group_size: int | None = None) -> None:
+def _write_parquet(loc: Location, table, row_group_size: int | None = None) -> None:
     _, pq = _pa()
-    tmp = _atomic_path(path)
-    pq.write_table(table, tmp, row_group_size=row_group_size)
-    _replace(tmp, path)
+    _write_atomic(loc, lambda f: pq.write_table(table, f, row_group_size=row_group_size))
 
 
 class PlanSource:
     """A plan dataset opened for reading row ranges without loading it whole.
 
     Parquet row counts come from the file footers; a row range reads only the row groups it
-    overlaps. An .npz source is small by definition and is held in memory.
+    overlaps. An .npz source is small by definition and is held in memory. The dataset is a
+    local path or a filesystem URI (``location``).
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: "str | Path | Location"):
         _, pq = _pa()
-        self.path = Path(path)
-        if not self.path.exists():
-            raise ValueError(f"{self.path}: no such file or directory")
+        loc = location(path)
+        self.path = _user_path(loc)
+        if not loc.exists():
+            raise ValueError(f"{loc}: no such file or directory")
         self._table = None
         self._groups = []  # (file, group index, first row, rows)
-        if self.path.suffix == ".npz":
-            self._table = dataset_to_table(_read_npz(self.path))
+        if loc.suffix == ".npz":
+            self._table = dataset_to_table(_read_npz(loc))
             self.num_rows = self._table.num_rows
-            self._files = [self.path]
+            self._files = [loc]
         else:
-            self._files = _parquet_files(self.path)
+            self._files = _parquet_files(loc)
             start = 0
             for f in self._files:
-                md = pq.ParquetFile(f).metadata
+                md = _parquet_call(f, lambda s: pq.ParquetFile(s).metadata)
                 for g in range(md.num_row_groups):
                     rows = md.row_group(g).num_rows
                     self._groups.append((f, g, start, rows))
@@ -479,19 +691,20 @@ class PlanSource:
         _, pq = _pa()
         if self._table is not None:
             return self._table.slice(0, 0)
-        return pq.read_schema(self._files[0]).remove_metadata().empty_table()
+        return _parquet_call(self._files[0], pq.read_schema).remove_metadata().empty_table()
 
     def fingerprint(self) -> str:
         """A digest of the source's file names, sizes and row count (resume checks it)."""
         h = hashlib.sha256(str(self.num_rows).encode())
         for f in self._files:
-            h.update(f"{f.name}:{f.stat().st_size}".encode())
+            h.update(f"{f.name}:{f.size()}".encode())
         return h.hexdigest()[:16]
 
     def _group(self, f, g):
         _, pq = _pa()
         if self._cache[0] != (f, g):
-            self._cache = ((f, g), pq.ParquetFile(f).read_row_group(g))
+            table = _parquet_call(f, lambda s: pq.ParquetFile(s).read_row_group(g))
+            self._cache = ((f, g), table)
         return self._cache[1]
 
     def read_rows(self, start: int, stop: int):
@@ -550,63 +763,250 @@ def output_columns(
     return out
 
 
-def part_path(out_dir: str | Path, index: int) -> Path:
-    """The file of output part `index`."""
-    return Path(out_dir) / f"part-{index:05d}.parquet"
+def part_path(out_dir, index: int) -> "Path | str":
+    """The file of output part `index` (a Path, or a URI for a URI `out_dir`)."""
+    return _user_path(_part(location(out_dir), index))
 
 
-def open_output(out_dir: str | Path, manifest: dict) -> set[int]:
+def _part(out: Location, index: int) -> Location:
+    return out.child(f"part-{index:05d}.parquet")
+
+
+_PART = re.compile(r"^part-(\d+)\.parquet$")
+_PART_TMP = re.compile(r"^\.part-(\d+)\.parquet\.tmp-")
+
+
+def part_indices(out_dir) -> set[int]:
+    """The indices of the complete parts in a refine output directory (every ``part-*.parquet``
+    there is complete: it got its name only once fully written)."""
+    return {int(m[1]) for n in location(out_dir).names() if (m := _PART.match(n))}
+
+
+def read_manifest(out_dir) -> dict | None:
+    """The ``_manifest.json`` of a refine output directory, or None where it has none."""
+    return _read_json(location(out_dir).child(MANIFEST))
+
+
+def write_manifest(out_dir, manifest: dict) -> None:
+    """Write (or replace) the manifest of a refine output directory, atomically."""
+    _write_json(location(out_dir).child(MANIFEST), manifest)
+
+
+def _differences(old: dict, new: dict) -> list[str]:
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+
+
+def _brief(value) -> str:
+    text = "absent" if value is None else json.dumps(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def open_output(out_dir, manifest: dict, *, parts=None) -> set[int]:
     """Prepare a refine output directory; return the indices of its complete parts.
 
     A fresh directory gets `manifest` (written atomically). An existing one must hold the same
-    manifest (same input and options), else ValueError; leftover temporary files of a killed
-    run are removed, and every ``part-*.parquet`` present is complete (it was renamed into place
-    only after it was fully written).
+    manifest (same input and options), else ValueError naming the keys that differ and their
+    values. Leftover temporary files of the parts `parts` (a killed run's) are removed, and
+    every ``part-*.parquet`` present is complete (it was renamed into place only after it was
+    fully written). The caller holds the lock (``lock_output``) that makes those parts its own.
+
+    Args:
+        out_dir: the directory (a local path or a URI; created if missing).
+        manifest: the run's input fingerprint and options (JSON values).
+        parts: the part indices this run writes, whose leftover temporary files it removes
+            (None: every part's).
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    mpath = out_dir / MANIFEST
-    text = json.dumps(manifest, sort_keys=True, indent=1)
-    if mpath.exists():
-        old = json.loads(mpath.read_text())
-        if old != json.loads(text):
-            diff = sorted(k for k in set(old) | set(manifest) if old.get(k) != manifest.get(k))
-            raise ValueError(
-                f"{out_dir}: holds the output of a different run (differs in {diff}); "
-                "use a new output directory or the same command"
-            )
-    else:
-        if any(out_dir.glob("part-*.parquet")):
-            raise ValueError(f"{out_dir}: has part files but no {MANIFEST}; refusing to mix")
-        tmp = _atomic_path(mpath)
-        tmp.write_text(text)
-        _replace(tmp, mpath)
-    for stale in out_dir.glob(".part-*.tmp-*"):
-        stale.unlink()
-    done = set()
-    for p in out_dir.glob("part-*.parquet"):
-        done.add(int(p.stem.split("-")[1]))
-    return done
+    out = location(out_dir)
+    out.mkdir()
+    manifest = json.loads(json.dumps(manifest, sort_keys=True))
+    old = read_manifest(out)
+    if old is not None and old != manifest:
+        diff = _differences(old, manifest)
+        values = "; ".join(f"{k}: {_brief(old.get(k))} there, {_brief(manifest.get(k))} here"
+                           for k in diff)  # fmt: skip
+        raise ValueError(
+            f"{out}: holds the output of a different run (differs in {diff}); {values}; "
+            "use a new output directory or the same command"
+        )
+    if old is None:
+        if part_indices(out):
+            raise ValueError(f"{out}: has part files but no {MANIFEST}; refusing to mix")
+        write_manifest(out, manifest)
+    mine = None if parts is None else set(parts)
+    for name in out.names():
+        m = _PART_TMP.match(name)
+        if m and (mine is None or int(m[1]) in mine):
+            out.child(name).remove()
+    return part_indices(out)
 
 
-def write_part(out_dir: str | Path, index: int, table: "pyarrow.Table") -> Path:
+def write_part(out_dir, index: int, table: "pyarrow.Table") -> "Path | str":
     """Write output part `index` to a temporary file, then rename it into place."""
-    path = part_path(out_dir, index)
-    _write_parquet(path, table.replace_schema_metadata({_FORMAT_KEY: FORMAT.encode()}))
-    return path
+    loc = _part(location(out_dir), index)
+    _write_parquet(loc, table.replace_schema_metadata({_FORMAT_KEY: FORMAT.encode()}))
+    return _user_path(loc)
 
 
-def write_summary(out_dir: str | Path, summary: dict) -> Path:
+def copy_part(from_dir, out_dir, index: int) -> None:
+    """Copy output part `index` of one refine output directory into another (the same bytes,
+    written under a temporary name and published as ``write_part`` does)."""
+    source = _part(location(from_dir), index)
+
+    def copy(f) -> None:
+        with source.open("rb") as g:
+            shutil.copyfileobj(g, f, 1 << 20)
+
+    _write_atomic(_part(location(out_dir), index), copy)
+
+
+def write_summary(out_dir, summary: dict) -> "Path | str":
     """Write the run summary JSON of a refine output directory (atomically)."""
-    path = Path(out_dir) / SUMMARY
-    tmp = _atomic_path(path)
-    tmp.write_text(json.dumps(summary, sort_keys=True, indent=1))
-    _replace(tmp, path)
-    return path
+    loc = location(out_dir).child(SUMMARY)
+    _write_json(loc, summary)
+    return _user_path(loc)
 
 
-def read_part_columns(out_dir: str | Path, index: int, names: tuple[str, ...]) -> dict:
+def read_part_columns(out_dir, index: int, names: tuple[str, ...]) -> dict:
     """Some columns of one output part, as numpy arrays (for run summaries)."""
     _, pq = _pa()
-    table = pq.read_table(part_path(out_dir, index), columns=list(names))
+    loc = _part(location(out_dir), index)
+    table = _parquet_call(loc, lambda s: pq.read_table(s, columns=list(names)))
     return {name: _column(table, name).to_numpy(zero_copy_only=False) for name in names}
+
+
+# --------------------------------------------------------------------------------------------
+# the lock a run holds on its output directory (or on its shard of it)
+
+
+class OutputLocked(RuntimeError):
+    """Another live run holds the lock on an output directory (or on that shard of it)."""
+
+
+def _lock_name(shard: tuple[int, int] | None) -> tuple[str, str]:
+    """(the lock file's name, how messages name what it guards)."""
+    if shard is None:
+        return ".lock", ""
+    i, n = shard
+    return f".lock-shard-{i}-of-{n}", f" (shard {i}/{n})"
+
+
+@contextlib.contextmanager
+def lock_output(out_dir, shard: tuple[int, int] | None = None) -> Iterator[None]:
+    """Hold an exclusive lock on `out_dir`, or on one shard of it, while the block runs.
+
+    On a local disk (a path or ``file://``) the lock is ``filelock``'s OS lock on
+    ``OUT/.lock`` (``.lock-shard-I-of-N`` for a shard), which dies with its process, so a killed
+    run's lock is free at once; ``<lock>.owner`` names the holder for the message. On a store
+    with no OS locks (``memory://``, ``s3://``, ``gs://``) the lock is a lease object at the same
+    name holding the owner's host, pid and a token, created exclusively (open mode "xb", where
+    the store supports it) and deleted at the end; a lease of a process that is no longer
+    running on this host is taken over, one from another host is refused until it is deleted.
+
+    Args:
+        out_dir: the output directory (created if missing).
+        shard: (i, n) to lock shard i of n only, None for the whole directory.
+
+    Raises:
+        OutputLocked: another run holds it; the message names its host, pid and start time.
+    """
+    loc = location(out_dir)
+    loc.mkdir()
+    name, what = _lock_name(shard)
+    lock = loc.child(name)
+    release = _os_lock(lock, what) if lock.local_path is not None else _lease(lock, what)
+    try:
+        yield
+    finally:
+        release()
+
+
+def _owner() -> dict:
+    return {
+        "host": _HOST,
+        "pid": os.getpid(),
+        "since": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "command": " ".join(sys.argv)[:300],
+    }
+
+
+def _locked(lock: Location, what: str, holder: dict | None, hint: str) -> OutputLocked:
+    out = lock.shown.rsplit("/", 1)[0] if lock.fs is not None else os.path.dirname(lock.shown)
+    who = "another run (no owner record)"
+    if holder:
+        who = f"pid {holder.get('pid')} on host {holder.get('host')}, since {holder.get('since')}"
+        who += f" ({holder['command']})" if holder.get("command") else ""
+    return OutputLocked(f"{out}{what} is locked by {who}; lock {lock.shown}: {hint}")
+
+
+def _os_lock(lock: Location, what: str) -> Callable[[], None]:
+    import filelock
+
+    owner = lock.sibling(lock.name + ".owner")
+    held = filelock.FileLock(lock.local_path)
+    try:
+        held.acquire(timeout=0)
+    except filelock.Timeout:
+        hint = "wait for that run to end, or use another output directory"
+        raise _locked(lock, what, _read_json(owner), hint) from None
+    try:
+        _write_json(owner, _owner())
+    except BaseException:
+        held.release()
+        raise
+
+    def release() -> None:
+        owner.remove()
+        held.release()
+
+    return release
+
+
+def _running_here(holder: dict) -> bool:
+    """False for a holder on this host whose process has ended; True otherwise (unknown)."""
+    if holder.get("host") != _HOST or not isinstance(holder.get("pid"), int):
+        return True
+    try:
+        os.kill(holder["pid"], 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _lease(lock: Location, what: str) -> Callable[[], None]:
+    import filelock
+
+    me = _owner() | {"token": uuid.uuid4().hex}
+    text = json.dumps(me, sort_keys=True, indent=1).encode()
+    # the takers of one lease on this host go one at a time (a stale lease is only ever taken
+    # over by a process on its own host, so two of them never both take it)
+    key = hashlib.sha256(lock.shown.encode()).hexdigest()[:16]
+    with filelock.FileLock(os.path.join(tempfile.gettempdir(), f"eco-jax-lease-{key}.lock")):
+        holder = _read_json(lock)
+        if holder is not None and _running_here(holder):
+            hint = (
+                "wait for that run to end, or use another output directory; if that run is "
+                "gone (its host is down), delete the lock"
+            )
+            raise _locked(lock, what, holder, hint)
+        if holder is not None:
+            lock.remove()  # its process has ended on this host: taken over
+        try:
+            with lock.open("xb") as f:
+                f.write(text)
+        except FileExistsError:
+            raise _locked(lock, what, _read_json(lock), "it was taken just now") from None
+        except (ValueError, NotImplementedError):  # no exclusive create on this store
+            with lock.open("wb") as f:
+                f.write(text)
+        holder = _read_json(lock)
+        if holder is None or holder.get("token") != me["token"]:
+            raise _locked(lock, what, holder, "it was taken just now")
+
+    def release() -> None:
+        now = _read_json(lock)
+        if now is not None and now.get("token") == me["token"]:
+            lock.remove()
+
+    return release
