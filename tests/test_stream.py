@@ -343,3 +343,17 @@ def test_workers_arguments_are_checked(tmp_path):
     with pytest.raises(ValueError, match="devices"):
         stream.run(tmp_path / "in.npz", tmp_path / "out", workers=2, devices=["a", "b"])
     assert not (tmp_path / "out").exists()  # nothing written
+
+
+def test_an_empty_input_refines_to_an_empty_output(tmp_path):
+    """Zero rows (an empty shard of a larger job, a filtered dataset): one empty part with the
+    output schema and a summary of zero rows, not an error."""
+    full = _dataset(3)
+    cut = {f: v[:0] for f, v in full._asdict().items() if isinstance(v, np.ndarray)}
+    empty = full._replace(**cut, ids={k: v[:0] for k, v in full.ids.items()})
+    io.write(tmp_path / "in.parquet", empty)
+    summary = stream.run(tmp_path / "in.parquet", tmp_path / "out", stream.RefineOptions())
+    assert summary.rows == 0
+    table = pq.read_table(tmp_path / "out")
+    assert table.num_rows == 0 and "refined_plan" in table.column_names
+    assert json.loads((tmp_path / "out" / "_summary.json").read_text())["rows"] == 0

@@ -16,6 +16,7 @@ file written by another tool: ``plan`` is then an object array of (n_r, D) array
 n_r != N are bad rows ("wrong N").
 """
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -164,7 +165,7 @@ def row_problems(ds: PlanDataset, n: int | None = None) -> np.ndarray:
     else:
         if ds.plan.shape[1] != n:
             flag(np.ones(b, bool), f"plan: wrong N (expected {n})")
-        finite = np.isfinite(ds.plan).reshape(b, -1).all(axis=1)
+        finite = np.isfinite(ds.plan).reshape(b, math.prod(ds.plan.shape[1:])).all(axis=1)
     flag(np.full(b, n < 3), "plan: N < 3")
     flag(~finite, "plan: non-finite value")
     dt = np.asarray(ds.dt, float)
