@@ -116,6 +116,7 @@ nav:
       - eco_jax.adapters: api/adapters.md
       - eco_jax.serve: api/serve.md
       - eco_jax.torch: api/torch.md
+      - eco_jax.ray_refine: api/ray_refine.md
       - eco_jax.closed_loop: api/closed_loop.md
       - eco_jax.tune: api/tune.md
       - eco_jax.studies: api/studies.md

@@ -142,7 +142,7 @@ def refine(
         dtype = kind if jnp.issubdtype(kind, jnp.floating) else "float32"
     with precision(dtype):
         out = _refine(plans, history, history_mask, config, dtype)
-    if as_numpy:
+    if as_numpy and not traced:  # traced weights with numpy plans: a traced result
         # np.asarray per leaf: at B = 1 several times cheaper than jax.device_get, which
         # dominated the closed-loop latency (bench/results/2026-12-22-solver-docstring-history.md)
         out = RefineResult(*(np.asarray(a) for a in out))
@@ -178,7 +178,8 @@ def program_args(plans, history, history_mask, weights, dtype, dt, limits) -> tu
     # host-side conversion for concrete inputs (numpy, or JAX arrays in host memory, read as
     # numpy views): the jit call then transfers everything at once. Eager jnp casts cost about
     # 0.2 ms each, and made a B = 1 refine of JAX arrays 3x slower than of numpy arrays.
-    xp = np if isinstance(plans, np.ndarray) or _on_host(plans) else jnp
+    host = isinstance(plans, np.ndarray) or _on_host(plans)
+    xp = np if host and not _checks.is_traced(history, history_mask, *weights) else jnp
     plans = xp.asarray(plans, dtype)
     history = xp.zeros((0, 3), dtype) if history is None else xp.asarray(history, dtype)
     if history_mask is None:

@@ -681,17 +681,19 @@ def _source_manifests(sources) -> dict:
         if m is None:
             raise ValueError(f"{s}: not a refine output directory (no {io.MANIFEST})")
         manifests.append(m)
-    for s, m in zip(sources[1:], manifests[1:]):
-        if m != manifests[0]:
-            diff = sorted(k for k in set(m) | set(manifests[0]) if m.get(k) != manifests[0].get(k))
-            values = "; ".join(
-                f"{k}: {manifests[0].get(k)!r} there, {m.get(k)!r} here" for k in diff
-            )
+    # a shard that came out complete (it held every part: the others hold none) has the
+    # unsharded manifest of the same run, which fits any layout of it
+    sharded = [m for m in manifests if m.get("shards") is not None]
+    ref = sharded[0] if sharded else manifests[0]
+    for s, m in zip(sources, manifests, strict=True):
+        if _whole(m) != _whole(ref) or m.get("shards", ref.get("shards")) != ref.get("shards"):
+            diff = sorted(k for k in set(m) | set(ref) if m.get(k) != ref.get(k))
+            values = "; ".join(f"{k}: {ref.get(k)!r} there, {m.get(k)!r} here" for k in diff)
             raise ValueError(
-                f"{s}: holds a different run or shard layout than {sources[0]} (differs in "
-                f"{diff}; {values[:400]})"
+                f"{s}: holds a different run or shard layout than the other sources (differs "
+                f"in {diff}; {values[:400]})"
             )
-    return manifests[0]
+    return ref
 
 
 def _spans(indices: list[int]) -> str:

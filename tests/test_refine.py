@@ -417,3 +417,19 @@ def test_padding_never_takes_a_column(x64):
     np.testing.assert_array_equal(part.num_steps[:7], full.num_steps[:7])
     assert np.all(np.asarray(part.num_steps[7:]) == 0) and np.all(full.num_steps[7:] > 0)
     np.testing.assert_array_equal(part.x[7:, :, :2], ref[7:, :, :2])  # the starts (pinned too)
+
+
+@pytest.mark.parametrize("kind", ["numpy", "jax"])
+def test_traced_weights_with_concrete_plans(real, kind):
+    """jax.grad with respect to the weights only (tune's case): concrete plans, traced weights
+    take the traced path, whatever the plans' kind; the gradient matches central differences."""
+    plans, h, m, _ = real
+    p = plans[:2] if kind == "numpy" else jnp.asarray(plans[:2])
+
+    def total(w_d):
+        res = eco.refine(p, h[:2], m[:2], weights=eco.Weights(3.0, 8.0, w_d))
+        return jnp.sum(res.objective)
+
+    g = jax.grad(total)(0.05)
+    fd = (total(0.05 + 1e-6) - total(0.05 - 1e-6)) / 2e-6
+    np.testing.assert_allclose(g, fd, rtol=1e-4)

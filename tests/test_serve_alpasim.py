@@ -614,7 +614,7 @@ def test_trajectories_eco_cannot_refine_are_named():
         "fewer than 2 poses": (rel[:1], xy[:1], now),
     }
     for reason, (r, p, t) in cases.items():
-        with pytest.raises(alpasim_serve._PassThrough, match=reason):
+        with pytest.raises(alpasim_serve.PassThrough, match=reason):
             alpasim_serve._refined_trajectory(ad, _trajectory_proto(r, p, t), t)
     with pytest.raises(ValueError, match="outside the egomotion"):  # passed through, by type
         later = 30 * STEP_US

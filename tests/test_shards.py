@@ -151,6 +151,26 @@ def test_three_shard_outputs_merged_equal_one_run(ref, tmp_path, capsys):
     assert not (tmp_path / "m2").exists() and not (tmp_path / "m3").exists()
 
 
+def test_more_shards_than_parts_merge(ref, tmp_path):
+    """More shards than parts: of two shards of a one-part input, one holds the part and comes
+    out complete (the unsharded manifest), the other holds none; they merge to one run's bytes,
+    in either order."""
+    src, ref_out = ref
+    one = tmp_path / "one_part_in"
+    ds, _ = _with_bad_rows(_dataset(C - 3))  # fewer rows than a chunk: one part
+    io.write(one, ds)
+    whole = tmp_path / "whole"
+    stream.run(one, whole, OPTIONS)
+    dirs = [tmp_path / f"s{i}" for i in range(2)]
+    for i in range(2):
+        stream.run(one, dirs[i], OPTIONS, shard=(i, 2))
+    full = [d for d in dirs if (d / io.SUMMARY).exists()]  # the shard that held the one part
+    assert len(full) == 1 and [io.part_indices(d) for d in dirs if d not in full] == [set()]
+    for k, order in enumerate((dirs, dirs[::-1])):
+        assert stream.merge(order, tmp_path / f"merged{k}").rows == C - 3
+        assert _files(tmp_path / f"merged{k}") == _files(whole)
+
+
 # holds the lock on OUT (argv[1]) until killed
 _HOLDER = textwrap.dedent(
     """

@@ -95,8 +95,9 @@ class ProxyConfig:
         return AlpasimAdapter(k=self.k, config=self.refine)
 
 
-class _Session:
-    """One rollout's state; every field behind ``lock``."""
+class Session:
+    """One rollout's state (the proxy's and ``serve.driver.EcoDriver``'s); every field behind
+    ``lock``."""
 
     def __init__(self, adapter: AlpasimAdapter):
         self.lock = threading.Lock()
@@ -105,8 +106,9 @@ class _Session:
         self.reasons: set[str] = set()
 
 
-class _PassThrough(Exception):
-    """ECO cannot refine this trajectory; the message is the reason (logged once per session)."""
+class PassThrough(Exception):
+    """ECO cannot refine this trajectory; the message is the reason (logged once per session;
+    the proxy and ``serve.driver.EcoDriver`` raise it)."""
 
 
 def _unary_methods() -> frozenset[str]:
@@ -156,26 +158,26 @@ def _refined_trajectory(
     """The driver's trajectory with its poses in (now, tau_N) refined (module Notation).
 
     Raises:
-        _PassThrough: ECO cannot refine it, or leaves it as it is.
+        PassThrough: ECO cannot refine it, or leaves it as it is.
     """
     if len(traj.poses) < 2:
-        raise _PassThrough("fewer than 2 poses")
+        raise PassThrough("fewer than 2 poses")
     plan = _arrays(traj)
     if not (np.isfinite(plan.positions).all() and np.isfinite(plan.quaternions).all()):
-        raise _PassThrough("non-finite pose")
+        raise PassThrough("non-finite pose")
     ts = plan.timestamps_us
     if np.any(np.diff(ts) <= 0):
-        raise _PassThrough("timestamps not increasing")
+        raise PassThrough("timestamps not increasing")
     n = int(np.floor((ts[-1] - now_us) * US / adapter.dt + 1e-6))  # as the adapter's grid
     if n < 3:
-        raise _PassThrough(f"fewer than 3 ECO waypoints of {adapter.dt} s before the last pose")
+        raise PassThrough(f"fewer than 3 ECO waypoints of {adapter.dt} s before the last pose")
     out = adapter.refine(plan, now_us)  # (now, then every t_m > now)
     end_us = now_us + round(n * adapter.dt / US)
     inner = (ts > now_us) & (ts < end_us)
     inner_out = (out.timestamps_us > now_us) & (out.timestamps_us < end_us)
     moved = np.abs(out.positions[inner_out, :2] - plan.positions[inner, :2])
     if moved.size == 0 or not np.isfinite(moved).all() or moved.max() <= UNCHANGED:
-        raise _PassThrough("ECO left the plan unchanged")
+        raise PassThrough("ECO left the plan unchanged")
     result = common_pb2.Trajectory()
     result.poses.extend(p for p in traj.poses if p.timestamp_us <= now_us)
     if not np.any(ts == now_us):
@@ -218,7 +220,7 @@ class EgodriverProxy(grpc.GenericRpcHandler):
             else upstream
         )
         self._lock = threading.Lock()  # the session table and the counters
-        self._sessions: dict[str, _Session] = {}
+        self._sessions: dict[str, Session] = {}
         self._counts: Counter = Counter()
         self._unary_methods = _unary_methods()
         self._hooks = {START: self._on_start, EGOMOTION: self._on_egomotion, DRIVE: self._on_drive}
@@ -306,14 +308,14 @@ class EgodriverProxy(grpc.GenericRpcHandler):
 
     # -- session hooks (after the driver answered OK) -------------------------------------------
 
-    def _session(self, uuid: str) -> "_Session | None":
+    def _session(self, uuid: str) -> "Session | None":
         with self._lock:
             return self._sessions.get(uuid)
 
     def _on_start(self, request: bytes, response: bytes) -> bytes:
         uuid = egodriver_pb2.DriveSessionRequest.FromString(request).session_uuid
         with self._lock:
-            self._sessions[uuid] = _Session(self.config.adapter())
+            self._sessions[uuid] = Session(self.config.adapter())
         return response
 
     def _on_close(self, request: bytes) -> None:
@@ -356,8 +358,8 @@ class EgodriverProxy(grpc.GenericRpcHandler):
             for i, traj in enumerate(trajectories):
                 try:
                     new = _refined_trajectory(session.adapter, traj, int(req.time_now_us))
-                except Exception as e:  # _PassThrough or a failure inside ECO
-                    reason = str(e) if isinstance(e, _PassThrough) else type(e).__name__
+                except Exception as e:  # PassThrough or a failure inside ECO
+                    reason = str(e) if isinstance(e, PassThrough) else type(e).__name__
                     self._count(f"passed: {reason}")
                     self._note(session, req.session_uuid, reason, None if i == 0 else i, e)
                     continue
@@ -371,13 +373,13 @@ class EgodriverProxy(grpc.GenericRpcHandler):
             self._counts[key] += 1
 
     @staticmethod
-    def _note(session: _Session, uuid: str, reason: str, sample=None, error=None) -> None:
+    def _note(session: Session, uuid: str, reason: str, sample=None, error=None) -> None:
         """Log a pass-through reason the first time a session meets it (session.lock held)."""
         if reason in session.reasons:
             return
         session.reasons.add(reason)
         which = "trajectory" if sample is None else f"sampled trajectory {sample - 1}"
-        detail = "" if error is None or isinstance(error, _PassThrough) else f" ({error})"
+        detail = "" if error is None or isinstance(error, PassThrough) else f" ({error})"
         logger.info(
             "eco-jax proxy: session %s: %s sent unrefined: %s%s (logged once per session)",
             uuid, which, reason, detail,
