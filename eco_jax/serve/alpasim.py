@@ -105,6 +105,27 @@ class Session:
         self.last_us: int | None = None  # the newest egomotion time submitted
         self.reasons: set[str] = set()
 
+    def note(self, log: logging.Logger, who: str, uuid: str, reason: str, sample=None, error=None):
+        """Log a pass-through reason the first time this session meets it (``lock`` held).
+
+        Args:
+            log: the server's logger.
+            who: the server's name in the line ("proxy", "driver").
+            uuid: the session's uuid.
+            reason: why the trajectory went unrefined.
+            sample: None for the main trajectory, i >= 1 for sampled trajectory i - 1.
+            error: the exception behind it, if any (shown unless it is a ``PassThrough``).
+        """
+        if reason in self.reasons:
+            return
+        self.reasons.add(reason)
+        which = "trajectory" if sample is None else f"sampled trajectory {sample - 1}"
+        detail = "" if error is None or isinstance(error, PassThrough) else f" ({error})"
+        log.info(
+            "eco-jax %s: session %s: %s sent unrefined: %s%s (logged once per session)",
+            who, uuid, which, reason, detail,
+        )  # fmt: skip
+
 
 class PassThrough(Exception):
     """ECO cannot refine this trajectory; the message is the reason (logged once per session;
@@ -339,7 +360,9 @@ class EgodriverProxy(grpc.GenericRpcHandler):
                 pos = (p.pose.vec.x, p.pose.vec.y, p.pose.vec.z)
                 quat = (p.pose.quat.w, p.pose.quat.x, p.pose.quat.y, p.pose.quat.z)
                 if not np.isfinite(pos + quat).all():
-                    self._note(session, msg.session_uuid, "non-finite egomotion pose skipped")
+                    session.note(
+                        logger, "proxy", msg.session_uuid, "non-finite egomotion pose skipped"
+                    )
                     continue
                 session.adapter.submit_egomotion(t, pos, quat)
                 session.last_us = t
@@ -361,7 +384,9 @@ class EgodriverProxy(grpc.GenericRpcHandler):
                 except Exception as e:  # PassThrough or a failure inside ECO
                     reason = str(e) if isinstance(e, PassThrough) else type(e).__name__
                     self._count(f"passed: {reason}")
-                    self._note(session, req.session_uuid, reason, None if i == 0 else i, e)
+                    session.note(
+                        logger, "proxy", req.session_uuid, reason, None if i == 0 else i, e
+                    )
                     continue
                 traj.CopyFrom(new)
                 changed = True
@@ -371,19 +396,6 @@ class EgodriverProxy(grpc.GenericRpcHandler):
     def _count(self, key: str) -> None:
         with self._lock:
             self._counts[key] += 1
-
-    @staticmethod
-    def _note(session: Session, uuid: str, reason: str, sample=None, error=None) -> None:
-        """Log a pass-through reason the first time a session meets it (session.lock held)."""
-        if reason in session.reasons:
-            return
-        session.reasons.add(reason)
-        which = "trajectory" if sample is None else f"sampled trajectory {sample - 1}"
-        detail = "" if error is None or isinstance(error, PassThrough) else f" ({error})"
-        logger.info(
-            "eco-jax proxy: session %s: %s sent unrefined: %s%s (logged once per session)",
-            uuid, which, reason, detail,
-        )  # fmt: skip
 
 
 def build_server(

@@ -298,7 +298,7 @@ class EcoDriver(BaseDriver):
                 try:
                     self._submit_egomotion(state, session)
                 except Exception as e:  # never raise into the servicer
-                    self._note(state, session.uuid, type(e).__name__, None, e)
+                    state.note(logger, "driver", session.uuid, type(e).__name__, None, e)
         self.inner.on_egomotion(session, new_poses)
 
     def on_route(self, session: SessionState) -> None:
@@ -318,7 +318,7 @@ class EcoDriver(BaseDriver):
             state = self._session(ctx.session.uuid)
             if state is not None:
                 with state.lock:
-                    self._note(state, ctx.session.uuid, type(e).__name__, None, e)
+                    state.note(logger, "driver", ctx.session.uuid, type(e).__name__, None, e)
             return result
 
     # -- public ------------------------------------------------------------------------------
@@ -347,7 +347,7 @@ class EcoDriver(BaseDriver):
         for t, pose in new:
             q = pose.quat_xyzw
             if not (np.isfinite(pose.position).all() and np.isfinite(q).all()):
-                self._note(state, session.uuid, "non-finite egomotion pose skipped")
+                state.note(logger, "driver", session.uuid, "non-finite egomotion pose skipped")
                 continue
             state.adapter.submit_egomotion(t, pose.position, (q[3], q[0], q[1], q[2]))
             state.last_us = int(t)
@@ -374,7 +374,7 @@ class EcoDriver(BaseDriver):
                 except Exception as e:  # PassThrough or a failure inside ECO
                     reason = str(e) if isinstance(e, PassThrough) else type(e).__name__
                     self._count(f"passed: {reason}")
-                    self._note(state, uuid, reason, None if i == 0 else i, e)
+                    state.note(logger, "driver", uuid, reason, None if i == 0 else i, e)
                     continue
                 changed = True
                 self._count("refined")
@@ -387,19 +387,6 @@ class EcoDriver(BaseDriver):
     def _count(self, key: str) -> None:
         with self._lock:
             self._counts[key] += 1
-
-    @staticmethod
-    def _note(state: Session, uuid: str, reason: str, sample=None, error=None) -> None:
-        """Log a pass-through reason the first time a session meets it (state.lock held)."""
-        if reason in state.reasons:
-            return
-        state.reasons.add(reason)
-        which = "trajectory" if sample is None else f"sampled trajectory {sample - 1}"
-        detail = "" if error is None or isinstance(error, PassThrough) else f" ({error})"
-        logger.info(
-            "eco-jax driver: session %s: %s sent unrefined: %s%s (logged once per session)",
-            uuid, which, reason, detail,
-        )  # fmt: skip
 
 
 # -- from a spec (carla-driver-interface serve --policy eco_jax.serve.driver:from_spec) -------
