@@ -132,23 +132,25 @@ class _Call:
     def __init__(self, config: RefineConfig, history_mask, device) -> None:
         self.config, self.device = config, device
         self.mask = _array(history_mask)
-        self.args = self.dtype = None
+        self.arrays = self.dtype = None
 
     def forward(self, plans, history, weights) -> list:
-        """``eco.refine`` on the arrays; keeps refine's program arguments for ``pullback``."""
+        """``eco.refine`` on the arrays; keeps them for ``pullback``."""
         p, h, w = _array(plans), _array(history), cost.Weights(*map(_array, weights))
-        self.dtype = _dtype(self.config, plans)
+        self.dtype, self.arrays = _dtype(self.config, plans), (p, h, w)
         with precision(self.dtype):
             res = refine_jax(p, h, self.mask, config=self.config, weights=w)
-            c = self.config
-            self.args = program_args(p, h, self.mask, w, self.dtype, c.dt, c.limits)
             return [to_torch(a, self.device) for a in res]
 
     def pullback(self, cotangents) -> tuple:
-        """The VJP of (plan, poses, objective, initial_objective) at the saved arguments."""
+        """The VJP of (plan, poses, objective, initial_objective) at the forward's inputs, cast
+        as refine casts them (``program_args``): only a backward pass pays for the casts."""
         statics = tuple(sorted(self.config.statics.items()))
+        c = self.config
         with precision(self.dtype):
-            p, h, m, w, dt, lim = self.args
+            p, h, m, w, dt, lim = program_args(
+                *self.arrays[:2], self.mask, self.arrays[2], self.dtype, c.dt, c.limits
+            )
             ct = tuple(_array(g) for g in cotangents)
             found = _pullback(p, h, m, w, dt, lim, ct, statics=statics)
             return tuple(jax.tree.map(np.asarray, found))
