@@ -150,6 +150,11 @@ class AlpasimAdapter:
             )
         return pad_log(times, np.stack(self._q))  # a few buffer shapes, compiled once each
 
+    def waypoints(self, last_us: int, now_us: int) -> int:
+        """N, the ECO waypoints tau_i = now + i dt (i = 1 .. N) at or before `last_us`, the
+        plan's last timestamp (module Notation); ``refine`` leaves a plan with N < 3 as it is."""
+        return int(np.floor((int(last_us) - int(now_us)) * US / self.dt + 1e-6))
+
     def refine(self, plan: Trajectory, now_us: int) -> Trajectory:
         """Refine a driver trajectory at time `now_us` (see the module Notation).
 
@@ -179,7 +184,7 @@ class AlpasimAdapter:
         if not (np.isfinite(world).all() and np.isfinite(plan.positions).all()):
             raise ValueError("plan poses must be finite")
         z = np.asarray(plan.positions, float)[:, 2]
-        n = int(np.floor(rel[-1] / self.dt + 1e-6))
+        n = self.waypoints(ts[-1], now_us)
         fixed = dict(k=self.k, dt=self.dt, n=n, **self.config.statics)
         m = len(ts)
         rel_p, world_p = pad_log(rel, world)  # M padded too: one compile per horizon, any M

@@ -189,7 +189,7 @@ def _refined_trajectory(
     ts = plan.timestamps_us
     if np.any(np.diff(ts) <= 0):
         raise PassThrough("timestamps not increasing")
-    n = int(np.floor((ts[-1] - now_us) * US / adapter.dt + 1e-6))  # as the adapter's grid
+    n = adapter.waypoints(ts[-1], now_us)
     if n < 3:
         raise PassThrough(f"fewer than 3 ECO waypoints of {adapter.dt} s before the last pose")
     out = adapter.refine(plan, now_us)  # (now, then every t_m > now)

@@ -209,7 +209,7 @@ def _refined_plan(adapter, plan: RigTrajectory, anchor: _Anchor, now_us: int) ->
     """
     local, after = _local_plan(plan, anchor, now_us)
     ts = local.timestamps_us
-    n = int(np.floor((ts[-1] - now_us) * US / adapter.dt + 1e-6))  # as the adapter's grid
+    n = adapter.waypoints(ts[-1], now_us)
     if n < 3:
         raise PassThrough(f"fewer than 3 ECO waypoints of {adapter.dt} s before the last pose")
     out = adapter.refine(local, now_us)  # rows as `local`: now, then each pose after now
