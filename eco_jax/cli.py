@@ -196,16 +196,23 @@ def cmd_refine(args) -> int:
             workers=args.workers, worker_threads=threads, shard=args.shard,
         )  # fmt: skip
     except (ValueError, io.OutputLocked) as e:
-        bar.close()
-        print(f"eco-jax refine: error: {e}", file=sys.stderr)
-        return 3 if isinstance(e, io.OutputLocked) else 2
+        return _dataset_error("refine", bar, e)
     bar.close()
     _print_refine_summary(args, summary, threads, pool_set, devices, span)
     return 0
 
 
+def _dataset_error(command: str, bar, error: Exception) -> int:
+    """Close `bar`, print `error`; the exit status: 3 when another run holds the output, else 2."""
+    from .data import io
+
+    bar.close()
+    print(f"eco-jax {command}: error: {error}", file=sys.stderr)
+    return 3 if isinstance(error, io.OutputLocked) else 2
+
+
 def _progress(bar):
-    """``on_part`` for ``stream.run`` / ``stream.merge``: advance `bar`, count resumed parts."""
+    """``on_part`` for ``stream.run``: advance `bar`, count resumed parts."""
     resumed = [0]
 
     def on_part(index, rows, was_done):
@@ -304,9 +311,7 @@ def cmd_merge(args) -> int:
     try:
         summary = stream.merge(args.outputs, args.into, on_part=lambda i, rows, done: bar.update())
     except (ValueError, io.OutputLocked) as e:
-        bar.close()
-        print(f"eco-jax merge: error: {e}", file=sys.stderr)
-        return 3 if isinstance(e, io.OutputLocked) else 2
+        return _dataset_error("merge", bar, e)
     bar.close()
     copied = summary.parts - summary.parts_resumed
     print(
